@@ -1,0 +1,219 @@
+"""The ``softpipe`` command line: parses options, calls one stage, maps errors to exit codes.
+
+Heavy imports happen inside the commands so that ``softpipe --help`` stays fast. Every
+:class:`~softpipe.errors.SoftpipeError` becomes one line on stderr and exit code 1.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated, NoReturn
+
+import typer
+
+from softpipe import __version__
+from softpipe.errors import NotBuiltError, SoftpipeError
+
+app = typer.Typer(
+    name="softpipe",
+    help=(
+        "Sense the shape of soft continuum robots with cameras: monocular SLAM projected onto "
+        "Piecewise Constant Curvature kinematics, evaluated against motion capture.\n\n"
+        "Stages (what `dvc repro` chains): ingest -> estimate -> evaluate -> report."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode="rich",
+)
+vocab_app = typer.Typer(help="Build and inspect ORB vocabularies (DBoW2 text format) for ORB-SLAM3.")
+schemas_app = typer.Typer(help="Export the JSON schemas of softpipe's tables and files.")
+app.add_typer(vocab_app, name="vocab")
+app.add_typer(schemas_app, name="schemas")
+
+STAGES = "Pipeline stages"
+TOOLS = "Tools"
+
+
+def _version_callback(value: bool) -> None:
+    if value:
+        typer.echo(f"softpipe {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version_callback, is_eager=True, help="Print the version and exit."),
+    ] = False,
+) -> None:
+    """softpipe command line."""
+
+
+def _not_built(command: str) -> NoReturn:
+    raise NotBuiltError(f"'softpipe {command}' is not built yet in softpipe {__version__}")
+
+
+# ----------------------------------------------------------------------------- stages
+
+
+@app.command(rich_help_panel=STAGES)
+def ingest(
+    trial_dir: Annotated[Path, typer.Argument(help="Raw trial folder (holds trial.yaml).")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder, e.g. datasets/interim/<trial>.")],
+    params: Annotated[
+        Path | None, typer.Option("--params", help="params.yaml (the 'ingest' group is read).")
+    ] = None,
+) -> None:
+    """Validate a trial folder and write time-synchronised Parquet tables.
+
+    Example: softpipe ingest datasets/raw/demo --out datasets/interim/demo
+    """
+    _not_built("ingest")
+
+
+@app.command(rich_help_panel=STAGES)
+def estimate(
+    interim_dir: Annotated[Path, typer.Argument(help="Ingested trial folder (output of ingest).")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder, e.g. datasets/processed/<trial>.")],
+    backend: Annotated[
+        str | None, typer.Option("--backend", help="SLAM backend: orbslam3, colmap or replay.")
+    ] = None,
+    replay: Annotated[
+        list[str] | None,
+        typer.Option("--replay", help="<camera>=<trajectory file> (TUM or EuRoC) for the replay backend."),
+    ] = None,
+    params: Annotated[
+        Path | None, typer.Option("--params", help="params.yaml (the 'estimate' group is read).")
+    ] = None,
+) -> None:
+    """Run SLAM per camera, align into the robot base frame S0, project onto PCC kinematics.
+
+    Example: softpipe estimate datasets/interim/demo --out datasets/processed/demo
+    """
+    _not_built("estimate")
+
+
+@app.command(rich_help_panel=STAGES)
+def evaluate(
+    processed_dir: Annotated[Path, typer.Argument(help="Estimated trial folder (output of estimate).")],
+    interim: Annotated[Path, typer.Option("--interim", help="The trial's ingested folder (ground truth).")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder, e.g. reports/<trial>.")],
+    params: Annotated[
+        Path | None, typer.Option("--params", help="params.yaml (the 'evaluate' group is read).")
+    ] = None,
+) -> None:
+    """Compute the paper's metrics (Table IV), APE/RPE and plots' data for one trial.
+
+    Example: softpipe evaluate datasets/processed/demo --interim datasets/interim/demo --out reports/demo
+    """
+    _not_built("evaluate")
+
+
+@app.command(rich_help_panel=STAGES)
+def report(
+    reports_dir: Annotated[Path, typer.Argument(help="Folder holding one evaluated folder per trial.")],
+    out: Annotated[Path, typer.Option("--out", help="Where index.html and report.pdf go.")],
+    params: Annotated[
+        Path | None, typer.Option("--params", help="params.yaml (the 'report' group is read).")
+    ] = None,
+) -> None:
+    """Write reports/index.html and reports/report.pdf over all evaluated trials.
+
+    Example: softpipe report reports --out reports
+    """
+    _not_built("report")
+
+
+@app.command(rich_help_panel=STAGES)
+def simulate(
+    study: Annotated[
+        str, typer.Option("--study", help="Study preset: paper-sim, paper-lab, demo, multi-segment.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Folder that receives one trial folder per trial.")],
+    jobs: Annotated[int, typer.Option("--jobs", min=1, help="Trials rendered in parallel.")] = 1,
+    seed: Annotated[int, typer.Option("--seed", help="Random seed of the study.")] = 0,
+) -> None:
+    """Write synthetic trials in the lab's raw format (video, Motive CSV, trial.yaml) plus truth.
+
+    Example: softpipe simulate --study demo --out datasets/raw
+    """
+    _not_built("simulate")
+
+
+# ----------------------------------------------------------------------------- tools
+
+
+@app.command(rich_help_panel=TOOLS)
+def metrics(
+    ref: Annotated[Path, typer.Argument(help="Reference (ground-truth) trajectory file.")],
+    est: Annotated[Path, typer.Argument(help="Estimated trajectory file.")],
+    fmt: Annotated[str, typer.Option("--format", help="File format: tum, euroc or kitti.")] = "tum",
+    align: Annotated[str, typer.Option("--align", help="Alignment: none, se3 or sim3.")] = "none",
+    max_dt: Annotated[
+        float, typer.Option("--max-dt", help="Largest timestamp difference for a pair, s.")
+    ] = 0.01,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Compare two trajectory files: e_t, e_R, e_theta_z and APE/RPE (evo-compatible).
+
+    Example: softpipe metrics gt.tum est.tum --align sim3 --json
+    """
+    _not_built("metrics")
+
+
+@app.command(rich_help_panel=TOOLS)
+def calibrate(
+    video: Annotated[Path, typer.Argument(help="Video of a checkerboard moved in front of the camera.")],
+    board: Annotated[str, typer.Option("--board", help="Inner corners as COLSxROWS, e.g. 9x6.")] = "9x6",
+    square: Annotated[float, typer.Option("--square", help="Square size, m.")] = 0.025,
+    out: Annotated[Path, typer.Option("--out", help="intrinsics.yaml to write.")] = Path("intrinsics.yaml"),
+) -> None:
+    """Calibrate camera intrinsics from a checkerboard video (OpenCV).
+
+    Example: softpipe calibrate board.mp4 --board 9x6 --square 0.025 --out intrinsics.yaml
+    """
+    _not_built("calibrate")
+
+
+@vocab_app.command("build")
+def vocab_build(
+    inputs: Annotated[list[Path], typer.Argument(help="Videos and/or image folders to train on.")],
+    out: Annotated[Path, typer.Option("--out", help="Vocabulary text file to write.")],
+    k: Annotated[int, typer.Option("--k", help="Branching factor.")] = 10,
+    levels: Annotated[int, typer.Option("--levels", help="Tree depth.")] = 4,
+) -> None:
+    """Train a DBoW2 text vocabulary of ORB descriptors (k-majority tree, idf weights).
+
+    Example: softpipe vocab build lab_videos/ --out voc.txt --k 10 --levels 4
+    """
+    _not_built("vocab build")
+
+
+@schemas_app.command("export")
+def schemas_export(
+    out: Annotated[Path, typer.Option("--out", help="Folder for the JSON schemas.")] = Path("schemas"),
+) -> None:
+    """Write schemas/*.json from the table and file schemas defined in code."""
+    from softpipe.schemas import export_all
+
+    for path in export_all(out):
+        typer.echo(str(path))
+
+
+def main() -> None:
+    """Console entry point: run the app, turn softpipe errors into one line and exit 1."""
+    try:
+        app()  # standalone: usage errors print and exit 2, --help exits 0
+    except SoftpipeError as err:
+        typer.echo(f"softpipe: error: {err}", err=True)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        typer.echo("softpipe: interrupted", err=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()
