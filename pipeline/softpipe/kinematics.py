@@ -407,7 +407,8 @@ def _check_chain_q(q: ArrayLike, robot: Robot) -> FloatArray:
     arr = np.asarray(q, dtype=np.float64)
     if arr.ndim < 2 or arr.shape[-2:] != (robot.n_segments, 3):
         raise ArgumentError(
-            f"q: expected shape (..., {robot.n_segments}, 3) (frames, segments, (Δx, Δy, δL)), found {arr.shape}"
+            f"q: expected shape (..., {robot.n_segments}, 3) (frames, segments, (Δx, Δy, δL)), "
+            f"found {arr.shape}"
         )
     return _check_q("q", arr)
 
