@@ -220,6 +220,47 @@ BACKBONE = register(
 )
 
 
+SERIES = register(
+    TableSchema(
+        name="series",
+        version=1,
+        description=(
+            "Per-frame camera poses of one trial for plots, long format: ground truth, SLAM in S0 "
+            "and projected, one row per camera, frame and kind (written by evaluate)."
+        ),
+        frames="S0->C",
+        columns=(
+            Column("camera", "string", "camera name"),
+            Column("frame", "int64", "0-based video frame index"),
+            Column("t_ns", "int64", "frame time on the reference clock", "ns"),
+            Column("kind", "string", "groundtruth, slam or projected"),
+            *_pose_columns("", "of the camera C in S0"),
+            Column("valid", "bool", "false where this kind has no pose for the frame"),
+        ),
+    )
+)
+
+SNAPSHOTS = register(
+    TableSchema(
+        name="snapshots",
+        version=1,
+        description=(
+            "Backbone points at a few instants for the 3-D shape figure: the estimate, and the "
+            "truth where a simulated trial provides it (written by evaluate)."
+        ),
+        columns=(
+            Column("frame", "int64", "0-based video frame index"),
+            Column("kind", "string", "estimate or truth"),
+            Column("segment", "string", "segment name"),
+            Column("s", "float64", "arc length from the robot base", "m"),
+            Column("x", "float64", "backbone point x in S0", "m"),
+            Column("y", "float64", "backbone point y in S0", "m"),
+            Column("z", "float64", "backbone point z in S0", "m"),
+        ),
+    )
+)
+
+
 # --------------------------------------------------------------------------- atomic output
 
 
