@@ -46,7 +46,9 @@ def _version_callback(value: bool) -> None:
 def _root(
     version: Annotated[
         bool,
-        typer.Option("--version", callback=_version_callback, is_eager=True, help="Print the version and exit."),
+        typer.Option(
+            "--version", callback=_version_callback, is_eager=True, help="Print the version and exit."
+        ),
     ] = False,
 ) -> None:
     """softpipe command line."""
@@ -150,18 +152,75 @@ def simulate(
 def metrics(
     ref: Annotated[Path, typer.Argument(help="Reference (ground-truth) trajectory file.")],
     est: Annotated[Path, typer.Argument(help="Estimated trajectory file.")],
-    fmt: Annotated[str, typer.Option("--format", help="File format: tum, euroc or kitti.")] = "tum",
-    align: Annotated[str, typer.Option("--align", help="Alignment: none, se3 or sim3.")] = "none",
+    fmt: Annotated[
+        str | None,
+        typer.Option("--format", help="File format: tum, euroc or kitti (default: detected per file)."),
+    ] = None,
+    align: Annotated[
+        str, typer.Option("--align", help="Alignment: none, se3, sim3, scale or origin (evo's options).")
+    ] = "none",
     max_dt: Annotated[
         float, typer.Option("--max-dt", help="Largest timestamp difference for a pair, s.")
     ] = 0.01,
+    delta: Annotated[int, typer.Option("--delta", help="RPE step, frames.")] = 1,
+    kitti_rate: Annotated[
+        float, typer.Option("--kitti-rate", help="Frame rate that stamps KITTI poses, Hz.")
+    ] = 10.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Compare two trajectory files: e_t, e_R, e_theta_z and APE/RPE (evo-compatible).
 
+    Poses are paired by nearest timestamp within --max-dt (evo's rule); the estimate is aligned
+    first when --align is given; e_t is in % of the reference's path length.
+
     Example: softpipe metrics gt.tum est.tum --align sim3 --json
     """
-    _not_built("metrics")
+    import json
+
+    from softpipe.errors import ConfigError
+    from softpipe.metrics import ALIGN_METHODS, compare_trajectories
+    from softpipe.sources.trajectory import FORMATS, read_trajectory
+
+    if fmt is not None and fmt.lower() not in FORMATS:
+        raise ConfigError(f"--format: expected one of {', '.join(FORMATS)}, found {fmt!r}")
+    if align not in ALIGN_METHODS:
+        raise ConfigError(f"--align: expected one of {', '.join(ALIGN_METHODS)}, found {align!r}")
+    if delta < 1:
+        raise ConfigError(f"--delta: expected a positive number of frames, found {delta}")
+    traj_ref = read_trajectory(ref, fmt, kitti_rate_hz=kitti_rate)
+    traj_est = read_trajectory(est, fmt, kitti_rate_hz=kitti_rate)
+    res = compare_trajectories(
+        traj_ref, traj_est, align=align, max_dt_s=max_dt, delta=delta, ref_name=str(ref), est_name=str(est)
+    )
+    if as_json:
+        typer.echo(json.dumps(res, sort_keys=True, allow_nan=False))
+        return
+    lines = [
+        f"{est} vs {ref}",
+        f"  pairs {res['pairs']} (of {res['est_poses']} / {res['ref_poses']} poses, max dt {max_dt} s), "
+        f"align {align}"
+        + (f", Sim(3) scale {res['sim3_scale']:.6g}" if res["sim3_scale"] is not None else ""),
+        f"  reference path length {res['path_length_m']:.6g} m",
+        "",
+        f"  {'e_t':<22}{res['e_t_percent']:>14.6g} %",
+        f"  {'e_R':<22}{res['e_R']:>14.6g}",
+        f"  {'e_theta_z':<22}{res['e_theta_z_rad']:>14.6g} rad",
+        "",
+        f"  {'':<26}" + "".join(f"{k:>12}" for k in ("rmse", "mean", "median", "std", "min", "max", "sse")),
+    ]
+    rows = [
+        ("APE translation [m]", "ape_translation_m"),
+        ("APE rotation [rad]", "ape_rotation_rad"),
+        (f"RPE translation [m] d={res['rpe_delta_frames']}", "rpe_translation_m"),
+        (f"RPE rotation [rad] d={res['rpe_delta_frames']}", "rpe_rotation_rad"),
+    ]
+    for label, key in rows:
+        stats = res[key]
+        lines.append(
+            f"  {label:<26}"
+            + "".join(f"{stats[k]:>12.6g}" for k in ("rmse", "mean", "median", "std", "min", "max", "sse"))
+        )
+    typer.echo("\n".join(lines))
 
 
 @app.command(rich_help_panel=TOOLS)
