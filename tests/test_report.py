@@ -150,6 +150,11 @@ def test_report_writes_every_file(trials_dir: Path, tmp_path: Path) -> None:
     assert html.count('<img src="data:image/png;base64,') == 12
     csv = pd.read_csv(out / "summary.csv")
     assert set(csv["trial"]) == {"a", "b", "c", "broken"}
+    errors = pd.read_csv(out / "plots" / "errors.csv")
+    a = errors[errors["trial"] == "a"]
+    assert len(a) == 30
+    # the slam series is offset by (+0.01, 0, -0.01) m from the ground truth in the fixture
+    assert np.allclose(a["e_t_slam_mm"], 1000 * np.sqrt(2) * 0.01, rtol=1e-5)
     dvc = json.loads((out / "summary.json").read_text())
     assert dvc["a/tip"]["e_t_projected"] == 1.0 and dvc["failed"] == 1
 

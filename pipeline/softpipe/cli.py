@@ -145,6 +145,33 @@ def simulate(
     _not_built("simulate")
 
 
+@app.command(rich_help_panel=STAGES)
+def batch(
+    stage: Annotated[str, typer.Argument(help="Stage to run: ingest, estimate or evaluate.")],
+    in_root: Annotated[Path, typer.Argument(help="Folder holding one input folder per trial.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder receiving one output folder per trial.")],
+    interim: Annotated[
+        Path | None, typer.Option("--interim", help="For evaluate: the folder of ingested trials.")
+    ] = None,
+    params: Annotated[
+        Path | None, typer.Option("--params", help="params.yaml (the stage's group is read).")
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Recompute trials that are up to date.")] = False,
+) -> None:
+    """Run one stage over every trial folder, recomputing only new or changed trials (what dvc.yaml calls).
+
+    A trial that fails gets failed.json with the reason and the others go on; outputs of removed trials
+    are removed. Exit code 0 even when some trials failed (the report shows them).
+
+    Example: softpipe batch ingest datasets/raw --out datasets/interim --params params.yaml
+    """
+    from softpipe.stages.batch import run_stage_batch
+
+    outcomes = run_stage_batch(stage, in_root, out, params, interim_root=interim, force=force)
+    counts = {s: sum(o.status == s for o in outcomes) for s in ("done", "skipped", "failed", "removed")}
+    typer.echo(f"{stage}: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+
+
 # ----------------------------------------------------------------------------- tools
 
 

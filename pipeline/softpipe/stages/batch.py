@@ -164,3 +164,76 @@ def discover(root: Path, marker: str) -> list[str]:
     if not root.is_dir():
         raise ConfigError(f"{root}: folder of trials not found")
     return sorted(p.name for p in root.iterdir() if p.is_dir() and (p / marker).is_file())
+
+
+# ----------------------------------------------------------------------------- the three stages
+
+#: stage -> (marker file of a finished input folder, params group)
+STAGE_INPUT_MARKER = {"ingest": "trial.yaml", "estimate": "ingest.json", "evaluate": "estimate.json"}
+
+
+def _trial_dir_of(interim_dir: Path) -> Path | None:
+    """The raw trial folder an ingested folder came from (its ingest.json names it)."""
+    doc_path = interim_dir / "ingest.json"
+    if not doc_path.is_file():
+        return None
+    try:
+        value = json.loads(doc_path.read_text(encoding="utf-8")).get("trial_dir")
+    except (OSError, json.JSONDecodeError):
+        return None
+    if not value:
+        return None
+    path = Path(value)
+    return path if path.is_absolute() else (interim_dir / path).resolve()
+
+
+def run_stage_batch(
+    stage: str,
+    in_root: Path,
+    out_root: Path,
+    params_path: Path | None,
+    interim_root: Path | None = None,
+    force: bool = False,
+    progress: Callable[[str], None] | None = None,
+) -> list[TrialOutcome]:
+    """``softpipe batch <stage>``: run ingest, estimate or evaluate over every trial folder."""
+    import importlib
+
+    from softpipe.params import load_group, parse_params
+
+    if stage not in STAGE_INPUT_MARKER:
+        raise ConfigError(f"unknown stage '{stage}'; expected one of {sorted(STAGE_INPUT_MARKER)}")
+    module = importlib.import_module(f"softpipe.stages.{stage}")
+    model = getattr(module, f"{stage.capitalize()}Params")
+    run = getattr(module, f"run_{stage}")
+    group = load_group(params_path, stage)
+    params = parse_params(model, group, source=f"{params_path or 'defaults'} [{stage}]")
+    marker = STAGE_INPUT_MARKER[stage]
+    if not in_root.is_dir():
+        raise ConfigError(f"{in_root}: folder of trials not found")
+    names = sorted(
+        p.name
+        for p in in_root.iterdir()
+        if p.is_dir() and ((p / marker).is_file() or (stage != "ingest" and (p / FAILED).is_file()))
+    )
+    if stage == "evaluate" and interim_root is None:
+        raise ConfigError("batch evaluate needs --interim (the folder of ingested trials)")
+    trials: dict[str, list[Path]] = {}
+    for name in names:
+        inputs = [in_root / name]
+        if stage == "estimate" and (raw := _trial_dir_of(in_root / name)) is not None and raw.is_dir():
+            inputs.append(raw)  # the videos are read from the raw trial folder
+        if stage == "evaluate" and interim_root is not None:
+            inputs.append(interim_root / name)
+        trials[name] = inputs
+
+    def run_one(name: str, out_dir: Path) -> object:
+        if stage == "evaluate":
+            assert interim_root is not None
+            return run(in_root / name, interim_root / name, params, out_dir)
+        return run(in_root / name, params, out_dir)
+
+    upstream = None if stage == "ingest" else (lambda name: in_root / name)
+    return run_batch(
+        stage, trials, out_root, group, run_one, upstream=upstream, force=force, progress=progress
+    )

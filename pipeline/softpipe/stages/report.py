@@ -267,13 +267,17 @@ def _read_optional(path: Path, schema: tables.TableSchema) -> pd.DataFrame | Non
     return df
 
 
-def trial_figures(r: TrialResult, params: ReportParams) -> list[tuple[str, Any]]:
-    """(caption, matplotlib Figure) pairs for one evaluated trial; empty for failed trials."""
+def trial_figures(r: TrialResult, params: ReportParams) -> tuple[list[tuple[str, Any]], list[pd.DataFrame]]:
+    """(caption, matplotlib Figure) pairs for one evaluated trial, and per-frame error tables.
+
+    Both are empty for failed trials.
+    """
     from softpipe import plots
 
     figs: list[tuple[str, Any]] = []
+    error_tables: list[pd.DataFrame] = []
     if r.status != "ok":
-        return figs
+        return figs, error_tables
     series = _read_optional(r.folder / "series.parquet", tables.SERIES)
     pose_cols = ["tx", "ty", "tz", "qw", "qx", "qy", "qz"]
     if series is not None and len(series):
@@ -318,6 +322,18 @@ def trial_figures(r: TrialResult, params: ReportParams) -> list[tuple[str, Any]]
                         "e_theta_z_rad": np.arccos(dz),
                     }
                 if errs:
+                    table = pd.DataFrame(
+                        {"trial": r.name, "camera": cam, "frame": gt["frame"], "t_s": gt["t_s"]}
+                    )
+                    for kind in ("slam", "projected"):
+                        col = np.full(len(table), np.nan)
+                        if kind in errs:
+                            _, gi, _ = np.intersect1d(
+                                gt["frame"], by_kind[kind]["frame"], return_indices=True
+                            )
+                            col[gi] = 1000 * errs[kind]["e_t_m"]
+                        table[f"e_t_{kind}_mm"] = col
+                    error_tables.append(table)
                     figs.append(
                         (
                             f"{r.name} / {cam}: error over time",
@@ -358,7 +374,7 @@ def trial_figures(r: TrialResult, params: ReportParams) -> list[tuple[str, Any]]
                 ),
             )
         )
-    return figs
+    return figs, error_tables
 
 
 def _png_data_uri(fig: Any, dpi: int) -> str:
@@ -415,9 +431,12 @@ def run_report(trials_dir: Path, params: ReportParams, out_dir: Path) -> ReportR
         if pdf is not None:
             _pdf_table_pages(pdf, params.title, "Per trial and camera (Table IV style)", s_head, s_body)
             _pdf_table_pages(pdf, params.title, "Aggregates: mean ± std (min, max)", a_head, a_body)
+        all_errors: list[pd.DataFrame] = []
         for r in results:
             figures = []
-            for caption, fig in trial_figures(r, params):
+            trial_figs, error_tables = trial_figures(r, params)
+            all_errors += error_tables
+            for caption, fig in trial_figs:
                 figures.append({"caption": caption, "src": _png_data_uri(fig, params.dpi)})
                 if pdf is not None:
                     pdf.savefig(fig)
@@ -442,6 +461,16 @@ def run_report(trials_dir: Path, params: ReportParams, out_dir: Path) -> ReportR
         pdf_path.unlink()
     else:
         written.append(pdf_path)
+
+    plot_csv = out_dir / "plots" / "errors.csv"
+    errors_df = (
+        pd.concat(all_errors, ignore_index=True)
+        if all_errors
+        else pd.DataFrame(columns=["trial", "camera", "frame", "t_s", "e_t_slam_mm", "e_t_projected_mm"])
+    )
+    with atomic_path(plot_csv) as tmp:
+        errors_df.to_csv(tmp, index=False, float_format="%.6g")
+    written.append(plot_csv)
 
     env = jinja2.Environment(
         loader=jinja2.PackageLoader("softpipe", "templates"), autoescape=jinja2.select_autoescape(["html"])

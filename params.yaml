@@ -1,0 +1,13 @@
+# Parameters of each stage (dvc.yaml names the groups). Defaults are in the code; what is
+# written here overrides them. `dvc exp run -S estimate.lambda_R=0.6` tries a variation.
+ingest:
+  max_gap_s: 0.1          # mocap gaps longer than this make the frames inside them invalid
+estimate:
+  backend: orbslam3       # orbslam3 | colmap | replay
+  lambda_R: 0.4           # weight of the rotation term in the projection cost
+  scale: auto             # auto | calibration | kinematics
+evaluate: {}
+report:
+  title: softpipe shape-sensing report
+  pdf: true
+  group_by: [trajectory, length, scene, backend]
