@@ -124,9 +124,17 @@ def report(
 ) -> None:
     """Write reports/index.html and reports/report.pdf over all evaluated trials.
 
-    Example: softpipe report reports --out reports
+    Example: softpipe report reports/trials --out reports
     """
-    _not_built("report")
+    from softpipe.params import load_params
+    from softpipe.stages.report import ReportParams, run_report
+
+    res = run_report(reports_dir, load_params(ReportParams, params, "report"), out)
+    typer.echo(
+        f"report: {res.trials} trial(s), {res.failed} failed -> {res.html}"
+        + (f", {res.pdf}" if res.pdf else "")
+        + f" ({res.seconds:.1f} s)"
+    )
 
 
 @app.command(rich_help_panel=STAGES)
