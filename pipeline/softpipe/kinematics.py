@@ -105,63 +105,93 @@ def pcc_functions(u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, Flo
     return f1, f2, g1, g2
 
 
+def _pcc_soa(
+    a: FloatArray, b: FloatArray, L: FloatArray, jacobian: bool
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Rotation and translation entries with the sample axes last ("structure of arrays").
+
+    ``a = Δx/d``, ``b = Δy/d`` (rad) and the arc length ``L`` (m) share a shape S. Returns
+    ``R`` (3, 3, *S), ``t`` (3, *S) and, with ``jacobian``, ``dR`` (2, 3, 3, *S) (d/da, d/db) and
+    ``dt`` (3, 3, *S) (d/da, d/db, d/dL); otherwise two empty arrays. This layout keeps every
+    operation on contiguous per-sample arrays, which the batched projection relies on for speed.
+    """
+    u = a * a + b * b
+    f1, f2, g1, g2 = pcc_functions(u)
+    shape = a.shape
+    # R = I - f1 M + f2 K with M = [[a², ab, 0], [ab, b², 0], [0, 0, u]] and
+    # K = [[0, 0, a], [0, 0, b], [-a, -b, 0]]; t = L (a f1, b f1, f2).
+    R = np.empty((3, 3, *shape))
+    f1a, f1b, f2a, f2b = f1 * a, f1 * b, f2 * a, f2 * b
+    R[0, 0] = 1.0 - f1a * a
+    R[0, 1] = -f1a * b
+    R[1, 0] = R[0, 1]
+    R[1, 1] = 1.0 - f1b * b
+    R[2, 2] = 1.0 - f1 * u
+    R[0, 2] = f2a
+    R[1, 2] = f2b
+    R[2, 0] = -f2a
+    R[2, 1] = -f2b
+    t = np.empty((3, *shape))
+    t[0] = L * f1a
+    t[1] = L * f1b
+    t[2] = L * f2
+    if not jacobian:
+        return R, t, np.empty(0), np.empty(0)
+    dR = np.empty((2, 3, 3, *shape))
+    dt = np.empty((3, 3, *shape))
+    ab, aa, bb = a * b, a * a, b * b
+    # d f(u)/da = 2 a g(u); dM/da = [[2a, b, 0], [b, 0, 0], [0, 0, 2a]], dK/da = e1 e3ᵀ - e3 e1ᵀ,
+    # and the same with a <-> b, e1 <-> e2 for d/db.
+    h1, h2 = 2.0 * a * g1, 2.0 * a * g2
+    D = dR[0]
+    D[0, 0] = -h1 * aa - 2.0 * f1a
+    D[0, 1] = -h1 * ab - f1b
+    D[1, 0] = D[0, 1]
+    D[1, 1] = -h1 * bb
+    D[2, 2] = -h1 * u - 2.0 * f1a
+    D[0, 2] = h2 * a + f2
+    D[1, 2] = h2 * b
+    D[2, 0] = -D[0, 2]
+    D[2, 1] = -D[1, 2]
+    dt[0, 0] = L * (a * h1 + f1)
+    dt[0, 1] = L * (b * h1)
+    dt[0, 2] = L * h2
+    h1, h2 = 2.0 * b * g1, 2.0 * b * g2
+    D = dR[1]
+    D[0, 0] = -h1 * aa
+    D[0, 1] = -h1 * ab - f1a
+    D[1, 0] = D[0, 1]
+    D[1, 1] = -h1 * bb - 2.0 * f1b
+    D[2, 2] = -h1 * u - 2.0 * f1b
+    D[0, 2] = h2 * a
+    D[1, 2] = h2 * b + f2
+    D[2, 0] = -D[0, 2]
+    D[2, 1] = -D[1, 2]
+    dt[1, 0] = L * (a * h1)
+    dt[1, 1] = L * (b * h1 + f1)
+    dt[1, 2] = L * h2
+    dt[2, 0] = f1a
+    dt[2, 1] = f1b
+    dt[2, 2] = f2
+    return R, t, dR, dt
+
+
 def _pcc_core(a: FloatArray, b: FloatArray, L: FloatArray, jacobian: bool) -> tuple[FloatArray, FloatArray]:
     """Transform (..., 4, 4) from a = Δx/d, b = Δy/d (rad) and arc length L (m).
 
     With ``jacobian`` also returns d T / d(a, b, L) as (..., 3, 4, 4); otherwise an empty array.
     """
-    u = a * a + b * b
-    f1, f2, g1, g2 = pcc_functions(u)
-    shape = a.shape
-    T = np.zeros((*shape, 4, 4))
-    T[..., 0, 0] = 1.0 - f1 * a * a
-    T[..., 0, 1] = -f1 * a * b
-    T[..., 1, 0] = T[..., 0, 1]
-    T[..., 1, 1] = 1.0 - f1 * b * b
-    T[..., 2, 2] = 1.0 - f1 * u
-    T[..., 0, 2] = f2 * a
-    T[..., 1, 2] = f2 * b
-    T[..., 2, 0] = -f2 * a
-    T[..., 2, 1] = -f2 * b
-    T[..., 0, 3] = L * a * f1
-    T[..., 1, 3] = L * b * f1
-    T[..., 2, 3] = L * f2
+    R, t, dR, dt = _pcc_soa(a, b, L, jacobian)
+    nd = a.ndim
+    T = np.zeros((*a.shape, 4, 4))
+    T[..., :3, :3] = np.moveaxis(R, (0, 1), (nd, nd + 1))
+    T[..., :3, 3] = np.moveaxis(t, 0, nd)
     T[..., 3, 3] = 1.0
     if not jacobian:
         return T, np.empty(0)
-    dT = np.zeros((*shape, 3, 4, 4))
-    # R = I - f1 M + f2 K with M = [[a², ab, 0], [ab, b², 0], [0, 0, u]], K = [[0, 0, a], [0, 0, b],
-    # [-a, -b, 0]], t = L (a f1, b f1, f2), and d f(u) / da = 2 a g(u).
-    for j, x in enumerate((a, b)):
-        h1, h2 = 2.0 * x * g1, 2.0 * x * g2  # d f1 / dx, d f2 / dx
-        D = dT[..., j, :, :]
-        D[..., 0, 0] = -h1 * a * a
-        D[..., 0, 1] = -h1 * a * b
-        D[..., 1, 1] = -h1 * b * b
-        D[..., 2, 2] = -h1 * u - f1 * 2.0 * x
-        D[..., 0, 2] = h2 * a
-        D[..., 1, 2] = h2 * b
-        D[..., 2, 0] = -h2 * a
-        D[..., 2, 1] = -h2 * b
-        D[..., 2, 3] = L * h2
-        if j == 0:  # dM/da = [[2a, b, 0], [b, 0, 0], [0, 0, 2a]], dK/da = e1 e3ᵀ - e3 e1ᵀ
-            D[..., 0, 0] -= 2.0 * f1 * a
-            D[..., 0, 1] -= f1 * b
-            D[..., 0, 2] += f2
-            D[..., 2, 0] -= f2
-            D[..., 0, 3] = L * (a * h1 + f1)
-            D[..., 1, 3] = L * b * h1
-        else:  # dM/db = [[0, a, 0], [a, 2b, 0], [0, 0, 2b]], dK/db = e2 e3ᵀ - e3 e2ᵀ
-            D[..., 1, 1] -= 2.0 * f1 * b
-            D[..., 0, 1] -= f1 * a
-            D[..., 1, 2] += f2
-            D[..., 2, 1] -= f2
-            D[..., 0, 3] = L * a * h1
-            D[..., 1, 3] = L * (b * h1 + f1)
-        D[..., 1, 0] = D[..., 0, 1]
-    dT[..., 2, 0, 3] = a * f1
-    dT[..., 2, 1, 3] = b * f1
-    dT[..., 2, 2, 3] = f2
+    dT = np.zeros((*a.shape, 3, 4, 4))
+    dT[..., :2, :3, :3] = np.moveaxis(dR, (0, 1, 2), (nd, nd + 1, nd + 2))
+    dT[..., :3, :3, 3] = np.moveaxis(dt, (0, 1), (nd, nd + 1))
     return T, dT
 
 
