@@ -264,12 +264,46 @@ def calibrate(
     board: Annotated[str, typer.Option("--board", help="Inner corners as COLSxROWS, e.g. 9x6.")] = "9x6",
     square: Annotated[float, typer.Option("--square", help="Square size, m.")] = 0.025,
     out: Annotated[Path, typer.Option("--out", help="intrinsics.yaml to write.")] = Path("intrinsics.yaml"),
+    max_rms: Annotated[
+        float, typer.Option("--max-rms", help="Refuse when the reprojection RMSE exceeds this, px.")
+    ] = 1.0,
+    max_views: Annotated[int, typer.Option("--max-views", min=3, help="Cap on views used.")] = 40,
+    min_views: Annotated[int, typer.Option("--min-views", min=3, help="Refuse with fewer views.")] = 10,
+    stride: Annotated[
+        int | None, typer.Option("--stride", min=1, help="Examine every n-th frame (default: ~300 frames).")
+    ] = None,
 ) -> None:
     """Calibrate camera intrinsics from a checkerboard video (OpenCV).
 
     Example: softpipe calibrate board.mp4 --board 9x6 --square 0.025 --out intrinsics.yaml
     """
-    _not_built("calibrate")
+    from softpipe.calibrate import calibrate_video, parse_board
+    from softpipe.sources.intrinsics import write_intrinsics
+
+    result = calibrate_video(
+        video,
+        parse_board(board),
+        square,
+        max_views=max_views,
+        min_views=min_views,
+        max_rms_px=max_rms,
+        stride=stride,
+    )
+    extra = {
+        "rms_px": result.rms_px,
+        "views_used": len(result.frames_used),
+        "frames_scanned": result.n_frames_scanned,
+        "coverage": result.coverage,
+    }
+    write_intrinsics(out, result.intrinsics, extra)
+    intr = result.intrinsics
+    for note in result.warnings:
+        typer.echo(f"softpipe: warning: {note}", err=True)
+    typer.echo(
+        f"{out}: {intr.width}x{intr.height} fx={intr.fx:.2f} fy={intr.fy:.2f} cx={intr.cx:.2f} "
+        f"cy={intr.cy:.2f} rms={result.rms_px:.3f} px over {len(result.frames_used)} views (board in "
+        f"{result.n_detected} of {result.n_frames_scanned} frames examined, coverage {result.coverage:.0%})"
+    )
 
 
 @vocab_app.command("build")

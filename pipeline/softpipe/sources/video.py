@@ -46,6 +46,7 @@ __all__ = [
     "DROP_GAP_FACTOR",
     "TIMECODE_HEADER",
     "VideoIndex",
+    "count_frames",
     "index_bag_images",
     "index_video",
     "iter_bag_frames",
@@ -276,6 +277,31 @@ def write_timestamps_file(path: Path | str, t_ns: Iterable[int] | NDArray[np.int
 # ----------------------------------------------------------------------------- index
 
 
+def _demux_pts(
+    path: Path, container: av.container.InputContainer, stream: av.VideoStream
+) -> list[int | None]:
+    """PTS of every packet that carries a picture, in demux (decode) order; None where absent."""
+    pts_list: list[int | None] = []
+    try:
+        for packet in container.demux(stream):
+            if packet.size == 0:  # the flush packet at the end of the demuxer
+                continue
+            pts_list.append(packet.pts)
+    except av.error.FFmpegError as err:
+        raise VideoError(f"{path}: demuxing failed after {len(pts_list)} packets: {err}") from err
+    return pts_list
+
+
+def count_frames(path: Path | str) -> int:
+    """Number of frames of a video (raw streams too), by demuxing packets; no timestamps needed."""
+    path = Path(path)
+    container = _open(path)
+    try:
+        return len(_demux_pts(path, container, _video_stream(path, container)))
+    finally:
+        container.close()
+
+
 def index_video(path: Path | str, timestamps: Path | str | None = None) -> VideoIndex:
     """Index a video by demuxing its packets: frame count, PTS and camera-clock times.
 
@@ -297,14 +323,7 @@ def index_video(path: Path | str, timestamps: Path | str | None = None) -> Video
         raw = fmt.split(",")[0] in _RAW_FORMATS
         codec = stream.codec_context.name
         width, height = int(stream.codec_context.width), int(stream.codec_context.height)
-        pts_list: list[int | None] = []
-        try:
-            for packet in container.demux(stream):
-                if packet.size == 0:  # the flush packet at the end of the demuxer
-                    continue
-                pts_list.append(packet.pts)
-        except av.error.FFmpegError as err:
-            raise VideoError(f"{path}: demuxing failed after {len(pts_list)} packets: {err}") from err
+        pts_list = _demux_pts(path, container, stream)
         nominal: float | None = None
         # r_frame_rate (base_rate) is the rate the timestamps are laid out on; average_rate is
         # frames / duration and so falls below it whenever frames were dropped.
