@@ -95,7 +95,33 @@ def estimate(
 
     Example: softpipe estimate datasets/interim/demo --out datasets/processed/demo
     """
-    _not_built("estimate")
+    from softpipe.params import load_group, parse_params
+    from softpipe.stages.estimate import EstimateParams, run_estimate
+
+    values = load_group(params, "estimate")
+    if backend is not None:
+        values["backend"] = backend
+    if replay:
+        pairs = {}
+        for item in replay:
+            cam, sep, path = item.partition("=")
+            if not sep or not cam or not path:
+                raise typer.BadParameter(
+                    f"expected <camera>=<trajectory file>, found {item!r}", param_hint="--replay"
+                )
+            pairs[cam] = str(Path(path).resolve())
+        values["replay"] = pairs
+        values.setdefault("backend", "replay")
+    est_params = parse_params(EstimateParams, values, f"{params or 'defaults'} [estimate]")
+    res = run_estimate(interim_dir, est_params, out)
+    for name, info in res.cameras.items():
+        typer.echo(
+            f"{name}: tracked {100 * info['tracked_fraction']:.1f} %, scale {info['scale']:.4g} "
+            f"({info['scale_source']})"
+        )
+    for w in res.warnings:
+        typer.echo(f"warning: {w}", err=True)
+    typer.echo(f"estimate: {res.frames} trajectory frames -> {res.out_dir} ({res.seconds:.1f} s)")
 
 
 @app.command(rich_help_panel=STAGES)

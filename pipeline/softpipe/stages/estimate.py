@@ -1,0 +1,381 @@
+"""The estimate stage: SLAM per camera, alignment into S0, PCC projection (Algorithm 1).
+
+``run_estimate(interim_dir, params, out_dir)`` reads an ingested trial (``ingest.json`` names
+the raw trial folder, whose ``trial.yaml`` gives the robot, the cameras and their videos), runs
+the chosen SLAM backend on every camera's video, ties each SLAM frame to S0 at the start of the
+trajectory t0 (the robot is straight there, so T_S0_C(t0) follows from the kinematics and the
+mount, eq. 3), fixes the monocular scale (from the calibration move's baseline when trial.yaml
+gives one, else from the kinematics), projects the poses onto the PCC model segment by segment,
+and writes, atomically (a temporary folder renamed at the end):
+
+- ``slam.parquet``: per camera and frame, state, tracked points, pose in the SLAM frame and in S0;
+- ``shape.parquet``: per trajectory frame and segment, q = (Δx, Δy, δL), cost, convergence and
+  the projected camera pose;
+- ``backbone.parquet``: backbone points of the estimated shape, in S0;
+- ``estimate.json``: backend, versions, runs, tracked fractions, maps, scale and its source,
+  timings, warnings.
+
+Ground truth is never read here.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, cast
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from softpipe import __version__
+from softpipe.errors import ProjectionError, SlamError, TrialError
+from softpipe.geometry import pose7_from_transform
+from softpipe.sources import tables
+from softpipe.sources.tables import atomic_path, write_json, write_table
+
+FloatArray = NDArray[np.float64]
+POSE = ("tx", "ty", "tz", "qw", "qx", "qy", "qz")
+
+
+class EstimateParams(BaseModel):
+    """The ``estimate`` group of params.yaml."""
+
+    model_config = ConfigDict(extra="forbid")
+    backend: Literal["orbslam3", "colmap", "replay"] = "orbslam3"
+    lambda_R: float = Field(0.4, gt=0, description="weight of the rotation term of the projection cost")
+    scale: Literal["auto", "calibration", "kinematics"] = Field(
+        "auto",
+        description="auto: the calibration baseline when trial.yaml gives one, else the kinematics",
+    )
+    projection_method: Literal["batched", "scipy"] = "batched"
+    backbone_samples: int = Field(20, ge=2, le=200, description="backbone points per segment")
+    orbslam3: dict[str, Any] = Field(default_factory=dict, description="ORB-SLAM3 backend parameters")
+    colmap: dict[str, Any] = Field(default_factory=dict, description="COLMAP backend parameters")
+    replay: dict[str, str] = Field(
+        default_factory=dict, description="replay backend: camera name -> trajectory file (TUM / EuRoC)"
+    )
+
+
+@dataclass(frozen=True)
+class EstimateResult:
+    out_dir: Path
+    cameras: dict[str, dict[str, Any]]
+    frames: int
+    seconds: float
+    warnings: list[str] = field(default_factory=list)
+
+
+def _read_ingest(interim_dir: Path) -> tuple[dict[str, Any], Path]:
+    path = interim_dir / "ingest.json"
+    if not path.is_file():
+        raise TrialError(f"{interim_dir}: not an ingested trial (no ingest.json); run softpipe ingest first")
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    raw = doc.get("trial_dir")
+    if not raw:
+        raise TrialError(f"{path}: field 'trial_dir' is missing; expected the raw trial folder")
+    trial_dir = Path(raw)
+    if not trial_dir.is_absolute():
+        trial_dir = (interim_dir / trial_dir).resolve()
+    return doc, trial_dir
+
+
+def _backend_params(params: EstimateParams, camera: str, trial_dir: Path) -> dict[str, Any]:
+    if params.backend == "replay":
+        if camera not in params.replay:
+            raise SlamError(
+                f"backend 'replay': no trajectory file for camera {camera!r}; "
+                f"give --replay {camera}=<file> (TUM or EuRoC)"
+            )
+        path = Path(params.replay[camera])
+        return {"file": str(path if path.is_absolute() else Path.cwd() / path)}
+    return dict(getattr(params, params.backend))
+
+
+def _frames(video: Path) -> Iterator[tuple[int, np.ndarray]]:
+    from softpipe.sources.video import iter_frames
+
+    yield from iter_frames(video, gray=True)
+
+
+def _nan_poses(n: int) -> FloatArray:
+    return np.full((n, 4, 4), np.nan)
+
+
+def _pose_frame(prefix: str, T: FloatArray) -> dict[str, FloatArray]:
+    out = np.full((len(T), 7), np.nan)
+    ok = np.isfinite(T).all(axis=(1, 2))
+    if ok.any():
+        out[ok] = pose7_from_transform(T[ok])
+    return {prefix + name: out[:, j] for j, name in enumerate(POSE)}
+
+
+def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> EstimateResult:
+    """Estimate SLAM poses, scale and PCC shape for one ingested trial; see the module doc."""
+    from softpipe import kinematics
+    from softpipe.projection import project
+    from softpipe.slam import align, get_backend
+    from softpipe.sources.intrinsics import fit_to_video, read_intrinsics
+    from softpipe.sources.trial import load_trial, to_robot
+    from softpipe.sources.video import index_video
+
+    start = time.perf_counter()
+    interim_dir, out_dir = Path(interim_dir), Path(out_dir)
+    ingest_doc, trial_dir = _read_ingest(interim_dir)
+    trial = load_trial(trial_dir)
+    spec = trial.spec
+    robot = to_robot(spec)
+    frames_df, _ = tables.read_table(interim_dir / "frames.parquet", tables.FRAMES)
+    warnings: list[str] = []
+    cam_info: dict[str, dict[str, Any]] = {}
+    slam_rows: list[pd.DataFrame] = []
+    s0_poses: dict[str, tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]] = {}
+    timings: dict[str, float] = {}
+
+    for ci, cam in enumerate(spec.cameras):
+        t_cam = time.perf_counter()
+        files = trial.files(cam.name)
+        fdf = frames_df[frames_df["camera"] == cam.name].sort_values("frame")
+        if fdf.empty:
+            raise TrialError(f"{interim_dir / 'frames.parquet'}: no frames for camera {cam.name!r}")
+        vindex = index_video(files.video, files.timestamps)
+        intr, note = fit_to_video(read_intrinsics(files.intrinsics), vindex.width, vindex.height)
+        if note:
+            warnings.append(f"camera {cam.name}: {note}")
+        backend = get_backend(params.backend)
+        track = backend.run(
+            _frames(files.video), cast(Any, intr), _backend_params(params, cam.name, trial_dir)
+        )
+        if len(track) != len(fdf) or not np.array_equal(track.frame, fdf["frame"].to_numpy()):
+            raise SlamError(
+                f"camera {cam.name}: backend {params.backend!r} returned {len(track)} frames, "
+                f"the video index has {len(fdf)}"
+            )
+        t0 = cam.calibration.last_frame + 1 if cam.calibration is not None else 0
+        if t0 >= len(track):
+            raise TrialError(
+                f"{trial.yaml_path}: cameras[{ci}].calibration.last_frame = {t0 - 1} leaves no trajectory "
+                f"frames in a video of {len(track)} frames"
+            )
+        posed = track.posed
+        traj_posed = np.flatnonzero(posed[t0:])
+        if traj_posed.size == 0:
+            raise SlamError(
+                f"camera {cam.name}: {params.backend} never tracked a trajectory frame "
+                f"(states: {dict(zip(*np.unique(track.state, return_counts=True), strict=True))}); "
+                "check the video's texture and lighting, the intrinsics, or try another backend"
+            )
+        tie = t0 + int(traj_posed[0])
+        if tie != t0:
+            warnings.append(
+                f"camera {cam.name}: not tracked at t0 (frame {t0}); S0 tied at frame {tie} instead, "
+                "where the robot is assumed still straight"
+            )
+        # Scale: calibration baseline when available (and asked), else kinematics.
+        calib = cam.calibration
+        use_calib = (
+            params.scale in ("auto", "calibration") and calib is not None and calib.baseline_m is not None
+        )
+        if params.scale == "calibration" and not use_calib:
+            raise TrialError(
+                f"{trial.yaml_path}: estimate.scale is 'calibration' but cameras[{ci}] has no "
+                "calibration.baseline_m"
+            )
+        T_slam = track.T_slam_C
+        if use_calib:
+            assert calib is not None and calib.baseline_m is not None
+            scale, diag = align.scale_from_baseline(
+                T_slam, calib.first_frame, calib.last_frame, calib.baseline_m
+            )
+            source = "calibration"
+        else:
+            scale, diag = align.scale_from_kinematics(T_slam, robot, ci, tie)
+            source = "kinematics"
+        T_S0_C0 = align.initial_camera_pose(robot, ci)
+        T_S0 = align.slam_to_s0(T_slam, T_S0_C0, scale, tie)
+        s0_poses[cam.name] = (fdf["frame"].to_numpy(), fdf["t_ns"].to_numpy(), T_S0)
+        traj = slice(t0, None)
+        cam_info[cam.name] = {
+            "backend": params.backend,
+            "segment": cam.segment,
+            "tracked_fraction": float(np.mean(track.state[traj] == "ok")),
+            "tracked_fraction_all_frames": track.tracked_fraction,
+            "posed_fraction": float(np.mean(posed[traj])),
+            "frames_total": len(track),
+            "trajectory_start_frame": t0,
+            "tie_frame": tie,
+            "scale": float(scale),
+            "scale_source": source,
+            "scale_diagnostics": _jsonable(diag),
+            "states": {
+                str(k): int(v) for k, v in zip(*np.unique(track.state, return_counts=True), strict=True)
+            },
+            "maps": sorted({int(m) for m in track.map_id if m >= 0}),
+            "backend_info": _jsonable(dict(track.info)),
+            "intrinsics": str(files.intrinsics.name),
+        }
+        slam_rows.append(
+            pd.DataFrame(
+                {
+                    "backend": params.backend,
+                    "run": int(track.info.get("kept_run", 0)) if isinstance(track.info, dict) else 0,
+                    "camera": cam.name,
+                    "frame": track.frame,
+                    "t_ns": fdf["t_ns"].to_numpy(),
+                    "state": track.state.astype(str),
+                    "tracked_points": track.tracked_points,
+                    **_pose_frame("slam_", T_slam),
+                    **_pose_frame("s0_", T_S0),
+                }
+            )
+        )
+        timings[f"slam_{cam.name}_s"] = time.perf_counter() - t_cam
+
+    # Projection over the trajectory frames of the reference camera (the first camera's clock).
+    t_proj = time.perf_counter()
+    ref_cam = spec.cameras[0].name
+    ref_frames, ref_t, _ = s0_poses[ref_cam]
+    t0_ref = cam_info[ref_cam]["trajectory_start_frame"]
+    sel = ref_frames >= t0_ref
+    frames_traj, t_traj = ref_frames[sel], ref_t[sel]
+    period = float(np.median(np.diff(ref_t))) if len(ref_t) > 1 else 1e9
+    T_meas = np.full((len(frames_traj), robot.n_cameras, 4, 4), np.nan)
+    for ci, cam in enumerate(spec.cameras):
+        _, t_c, T_c = s0_poses[cam.name]
+        j = np.clip(np.searchsorted(t_c, t_traj), 1, len(t_c) - 1) if len(t_c) > 1 else np.zeros_like(t_traj)
+        if len(t_c) > 1:
+            left_closer = np.abs(t_c[j - 1] - t_traj) < np.abs(t_c[j] - t_traj)
+            j = np.where(left_closer, j - 1, j)
+        close = np.abs(t_c[j] - t_traj) <= 0.5 * period
+        T_meas[close, ci] = T_c[j[close]]
+    try:
+        res = project(T_meas, robot, lambda_R=params.lambda_R, method=params.projection_method)
+    except ProjectionError:
+        raise
+    timings["projection_s"] = time.perf_counter() - t_proj
+
+    shape_parts = []
+    for si, seg in enumerate(robot.segments):
+        ci = next(k for k, c in enumerate(robot.cameras) if c.segment == si)
+        shape_parts.append(
+            pd.DataFrame(
+                {
+                    "frame": frames_traj,
+                    "t_ns": t_traj,
+                    "segment": seg.name,
+                    "camera": robot.cameras[ci].name,
+                    "dx": res.q[:, si, 0],
+                    "dy": res.q[:, si, 1],
+                    "dl": res.q[:, si, 2],
+                    "cost": res.cost[:, si],
+                    "converged": res.converged[:, si],
+                    **_pose_frame("", res.T_S0_C_projected[:, ci]),
+                }
+            )
+        )
+    shape_df = pd.concat(shape_parts, ignore_index=True)
+
+    ok = np.isfinite(res.q).all(axis=(1, 2))
+    bb_parts = []
+    if ok.any():
+        s, points, _ = kinematics.backbone(res.q[ok], robot, samples_per_segment=params.backbone_samples)
+        seg_of = np.repeat([seg.name for seg in robot.segments], len(s) // robot.n_segments)
+        n_ok = int(ok.sum())
+        bb_parts.append(
+            pd.DataFrame(
+                {
+                    "frame": np.repeat(frames_traj[ok], len(s)),
+                    "segment": np.tile(seg_of, n_ok),
+                    "s": np.tile(s, n_ok),
+                    "x": points[:, :, 0].ravel(),
+                    "y": points[:, :, 1].ravel(),
+                    "z": points[:, :, 2].ravel(),
+                }
+            )
+        )
+    bb_df = (
+        pd.concat(bb_parts, ignore_index=True)
+        if bb_parts
+        else pd.DataFrame({c: [] for c in tables.BACKBONE.column_names})
+    )
+
+    doc = {
+        "status": "ok",
+        "trial": trial.name,
+        "trial_dir": str(trial_dir),
+        "softpipe_version": __version__,
+        "backend": params.backend,
+        "params": params.model_dump(),
+        "cameras": cam_info,
+        "projection": {
+            "method": res.method,
+            "lambda_R": res.lambda_R,
+            "frames": len(frames_traj),
+            "frames_projected": int(ok.sum()),
+            "converged_fraction": float(np.mean(res.converged)) if res.converged.size else 0.0,
+            "cost_median": float(np.nanmedian(res.cost)) if ok.any() else None,
+            "reference_camera": ref_cam,
+        },
+        "sync": ingest_doc.get("sync", {}),
+        "tags": dict(spec.tags or {}),
+        "timings_s": {k: round(v, 4) for k, v in timings.items()},
+        "warnings": warnings,
+    }
+    with atomic_path(out_dir) as tmp:
+        tmp.mkdir(parents=True)
+        write_table(tmp / "slam.parquet", tables.SLAM, pd.concat(slam_rows, ignore_index=True))
+        write_table(tmp / "shape.parquet", tables.SHAPE, shape_df)
+        write_table(tmp / "backbone.parquet", tables.BACKBONE, bb_df)
+        doc["timings_s"]["total"] = round(time.perf_counter() - start, 4)
+        write_json(tmp / "estimate.json", doc)
+    return EstimateResult(out_dir, cam_info, len(frames_traj), time.perf_counter() - start, warnings)
+
+
+def _jsonable(obj: Any) -> Any:
+    """Plain JSON types (numpy scalars/arrays become numbers/lists; NaN becomes None)."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, str | int | bool) or obj is None:
+        return obj
+    return str(obj)
+
+
+class _CameraDoc(BaseModel):
+    """Per camera in estimate.json (more keys are written; these are always there)."""
+
+    model_config = ConfigDict(extra="allow")
+    backend: str
+    tracked_fraction: float = Field(description="fraction of trajectory frames tracked (state ok)")
+    scale: float = Field(description="metres per SLAM unit")
+    scale_source: Literal["calibration", "kinematics"]
+    trajectory_start_frame: int
+    tie_frame: int = Field(description="frame where the SLAM frame was tied to S0 (t0 when tracked there)")
+    frames_total: int
+
+
+class _EstimateDoc(BaseModel):
+    """estimate.json of a trial that was estimated."""
+
+    model_config = ConfigDict(extra="allow")
+    status: Literal["ok"]
+    trial: str
+    backend: str
+    softpipe_version: str
+    cameras: dict[str, _CameraDoc]
+    projection: dict[str, Any]
+    warnings: list[str]
+
+
+JSON_SCHEMAS = {"estimate": _EstimateDoc.model_json_schema}
