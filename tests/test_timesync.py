@@ -109,3 +109,68 @@ def test_bad_arguments() -> None:
         estimate_offset(tc, xc, tr, xr, max_offset_s=-1.0)
     with pytest.raises(ArgumentError, match=r"R: expected shape \(3, 3, 3\)"):
         rotation_rate_from_poses(tc[:3], np.eye(3)[None])
+
+
+# ----------------------------------------------------------------------------- visual rate
+
+
+def rotating_view(n: int, w: int = 320, h: int = 240, f: float = 260.0, seed: int = 0):
+    """Frames of a textured far scene seen by a camera that only rotates: H_i = K R_i^T K_big^-1."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    big = cv2.GaussianBlur(rng.integers(0, 256, (3 * h, 3 * w)).astype(np.uint8), (0, 0), 2.0)
+    big = cv2.normalize(big, None, 0, 255, cv2.NORM_MINMAX)
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    K_big = np.array([[f, 0, 1.5 * w], [0, f, 1.5 * h], [0, 0, 1.0]])
+    t = (np.arange(n) * 1e9 / 30).astype(np.int64)
+    rv = np.stack(
+        [
+            0.1 * np.sin(2 * np.pi * 0.7 * t * 1e-9),
+            0.08 * np.sin(2 * np.pi * 0.4 * t * 1e-9 + 1),
+            0.05 * t * 1e-9,
+        ],
+        axis=1,
+    )
+    R = Rotation.from_rotvec(rv).as_matrix()  # R_W_Ci
+    frames = [cv2.warpPerspective(big, K @ Ri.T @ np.linalg.inv(K_big), (w, h)) for Ri in R]
+    return frames, t, K, R
+
+
+def test_visual_rate_known_answer() -> None:
+    from softpipe.visual_rate import rotation_rate_from_frames
+
+    frames, t, K, R = rotating_view(12)
+    tm, rate = rotation_rate_from_frames(frames, t, K, np.zeros(5))
+    _, truth = rotation_rate_from_poses(t, R)
+    assert tm.tolist() == (t[:-1] + np.diff(t) // 2).tolist()
+    assert np.all(np.isfinite(rate))
+    np.testing.assert_allclose(rate, truth, atol=0.03)  # rad/s, ~1e-3 rad per frame
+    assert truth.max() > 0.4
+
+
+def test_visual_rate_downscales_and_flags_blank_frames() -> None:
+    from softpipe.visual_rate import rotation_rate_from_frames
+
+    frames, t, K, R = rotating_view(6, w=640, h=480, f=520.0)
+    frames[3] = np.zeros_like(frames[3])  # nothing to track
+    _, rate = rotation_rate_from_frames(frames, t, K, np.zeros(4), max_width=320)
+    _, truth = rotation_rate_from_poses(t, R)
+    assert np.isnan(rate[[2, 3]]).all()
+    np.testing.assert_allclose(rate[[0, 1, 4]], truth[[0, 1, 4]], atol=0.05)
+
+
+def test_visual_rate_bad_inputs() -> None:
+    from softpipe.visual_rate import rotation_rate_from_frames
+
+    frames, t, K, _ = rotating_view(3)
+    with pytest.raises(ArgumentError, match=r"frames: found 3 frames, expected 4"):
+        rotation_rate_from_frames(frames, np.append(t, t[-1] + 1), K, [])
+    with pytest.raises(ArgumentError, match=r"frames\[1\]: expected a grayscale uint8 image"):
+        rotation_rate_from_frames([frames[0], frames[1].astype(float)], t[:2], K, [])
+    with pytest.raises(ArgumentError, match=r"K: expected a \(3, 3\) camera matrix"):
+        rotation_rate_from_frames(frames, t, np.eye(2), [])
+    with pytest.raises(ArgumentError, match="dist: expected 0, 4, 5"):
+        rotation_rate_from_frames(frames, t, K, [0.1, 0.2])
+    with pytest.raises(ArgumentError, match="t_camera_ns: expected strictly increasing"):
+        rotation_rate_from_frames(frames, t[::-1], K, [])
