@@ -114,14 +114,16 @@ def rotation_rate_from_frames(
     Ks = K0
     count = 0
     for i, frame in enumerate(frames):
-        img = np.asarray(frame)
+        img: NDArray[np.uint8] = np.asarray(frame)
         if img.ndim != 2 or img.dtype != np.uint8:
             raise ArgumentError(
                 f"frames[{i}]: expected a grayscale uint8 image (H, W), found {img.dtype} {img.shape}"
             )
         scale = min(1.0, max_width / img.shape[1])
         if scale < 1.0:
-            img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+            img = np.asarray(
+                cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA), np.uint8
+            )
         Ks = np.diag([scale, scale, 1.0]) @ K0
         if prev is not None:
             if prev.shape != img.shape:
@@ -150,13 +152,9 @@ def _pair_angle(
     p0 = cv2.goodFeaturesToTrack(a, maxCorners=max_corners, qualityLevel=0.01, minDistance=7, blockSize=7)
     if p0 is None or len(p0) < min_inliers:
         return float("nan")
-    lk = {
-        "winSize": (21, 21),
-        "maxLevel": 3,
-        "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
-    }
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, None, **lk)
-    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, None, **lk)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, None, winSize=(21, 21), maxLevel=3, criteria=crit)
+    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, None, winSize=(21, 21), maxLevel=3, criteria=crit)
     # Forward-backward check: a track that does not come back to where it started is wrong.
     fb = np.linalg.norm((p0 - p0b).reshape(-1, 2), axis=1)
     good = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < 1.0)
