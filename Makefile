@@ -9,7 +9,8 @@ APT_PKGS := libgl1 libegl1 libopengl0 libsm6 libice6 libx11-6 libxext6 chromium
 .PHONY: demo install system-deps test lint bench clean-outputs
 
 demo: install
-	$(BIN)/softpipe --version
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc repro
+	@echo "report: $(CURDIR)/reports/index.html"
 
 install: system-deps $(BIN)/softpipe
 
