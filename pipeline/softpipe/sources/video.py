@@ -91,7 +91,8 @@ class VideoIndex:
         t_camera_ns: int64 frame times on the camera clock, ns, strictly increasing.
         timestamps_source: ``"container"`` (the PTS), ``"file"`` (a timecode v2 file),
             ``"bag_header"`` (ROS header stamps) or ``"bag_record"`` (bag record times).
-        nominal_fps: the rate the container declares, None for raw streams and bags.
+        nominal_fps: the rate the container declares (or FFmpeg infers from its PTS steps), None
+            for raw streams and bags.
         dropped_before: int64 number of frames judged missing just before each frame
             (first entry 0), from gaps longer than ``DROP_GAP_FACTOR`` median periods.
         frame_period_ns: median frame period, ns (NaN for a one-frame video).
