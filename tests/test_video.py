@@ -98,7 +98,7 @@ def test_written_mp4_roundtrips_frame_count_and_pts(written: tuple[Path, np.ndar
 
 
 def test_index_sorts_reordered_b_frames(written: tuple[Path, np.ndarray]) -> None:
-    path, t = written
+    path, _ = written
     with av.open(str(path)) as c:
         demux_order = [p.pts for p in c.demux(video=0) if p.size]
     assert demux_order != sorted(demux_order)  # libx264 wrote B-frames: decode order != display order
@@ -261,7 +261,7 @@ def test_write_timestamps_file_bad_input(tmp_path: Path) -> None:
         (ramp_frames(3), times(3)[::-1].copy(), {}, "frame 1 .* does not come after frame 0"),
         ([np.zeros((48, 64), np.float32)], times(1), {}, r"frames\[0\]: expected uint8"),
         ([np.zeros((48, 64), np.uint8), np.zeros((48, 66), np.uint8)], times(2), {}, r"frames\[1\]: shape"),
-        (ramp_frames(2), times(2), {"time_base": Fraction(1, 1000)}, "time_base: expected 1/90000 or 1/1000000"),
+        (ramp_frames(2), times(2), {"time_base": Fraction(1, 1000)}, "time_base: expected 1/90000"),
         (ramp_frames(2), times(2), {"crf": 60}, "crf: expected 0..51"),
         (ramp_frames(2), np.array([0.0, 1.0]), {}, "t_ns: expected a non-empty 1-D integer array"),
     ],
