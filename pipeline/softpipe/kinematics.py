@@ -52,12 +52,12 @@ __all__ = [
     "segment_transform_jacobian",
 ]
 
-# Below this value of u = θ² the Taylor series is used. At u = 4 the 16-term series is exact to
-# ~1e-20 (last term 4^15 / 33! ≈ 1e-28) and the closed forms lose at most a few ulp to
-# cancellation (the numerator of g1 is ~0.5 against terms of ~1.4), so both branches agree to
-# ~1e-16 at the switch (tests/test_kinematics.py checks it).
-_SERIES_U_MAX = 4.0
-_N_TERMS = 16
+# Below this value of u = θ² (θ < 1.5 rad) the Taylor series is used. There the 11-term series
+# is exact to ~1e-19 (first omitted term of f2: 2.25^11 / 23! ≈ 3e-19) and above it the closed
+# forms lose at most a few ulp to cancellation (the numerator of g1 is ~0.18 against terms of
+# ~0.9), so both branches agree to ~1e-15 relative at the switch (tests/test_kinematics.py).
+_SERIES_U_MAX = 2.25
+_N_TERMS = 11
 
 
 def _series_coefficients() -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -78,8 +78,20 @@ _C_F1, _C_F2, _C_G1, _C_G2 = _series_coefficients()
 def _horner(coeffs: FloatArray, u: FloatArray) -> FloatArray:
     out = np.full_like(u, coeffs[0])
     for c in coeffs[1:]:
-        out = out * u + c
+        out *= u
+        out += c
     return out
+
+
+def _series(u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    return _horner(_C_F1, u), _horner(_C_F2, u), _horner(_C_G1, u), _horner(_C_G2, u)
+
+
+def _closed(u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    th = np.sqrt(u)
+    s, c = np.sin(th), np.cos(th)
+    one_minus_c = 2.0 * np.sin(0.5 * th) ** 2  # no cancellation, unlike 1 - cos
+    return one_minus_c / u, s / th, (0.5 * th * s - one_minus_c) / (u * u), (th * c - s) / (2.0 * th * u)
 
 
 def pcc_functions(u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -91,17 +103,14 @@ def pcc_functions(u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, Flo
     """
     u = np.asarray(u, dtype=np.float64)
     small = u < _SERIES_U_MAX
-    # Both branches are evaluated on every element (vectorised); the closed forms get a dummy
-    # argument where the series is used so they never divide by zero.
-    us = np.where(small, u, 0.0)
-    ul = np.where(small, _SERIES_U_MAX, u)
-    th = np.sqrt(ul)
-    s, c = np.sin(th), np.cos(th)
-    one_minus_c = 2.0 * np.sin(0.5 * th) ** 2  # no cancellation, unlike 1 - cos
-    f1 = np.where(small, _horner(_C_F1, us), one_minus_c / ul)
-    f2 = np.where(small, _horner(_C_F2, us), s / th)
-    g1 = np.where(small, _horner(_C_G1, us), (0.5 * th * s - one_minus_c) / (ul * ul))
-    g2 = np.where(small, _horner(_C_G2, us), (th * c - s) / (2.0 * th * ul))
+    # Each element takes one branch; a batch that lies wholly in one branch skips the other.
+    if np.all(small):
+        return _series(u)
+    if not np.any(small):
+        return _closed(u)
+    lo = _series(np.where(small, u, 0.0))
+    hi = _closed(np.where(small, _SERIES_U_MAX, u))  # dummy argument: never divides by zero
+    f1, f2, g1, g2 = (np.where(small, x, y) for x, y in zip(lo, hi, strict=True))
     return f1, f2, g1, g2
 
 
