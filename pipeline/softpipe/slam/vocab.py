@@ -94,8 +94,15 @@ def orb_extractor(n_features: int = 1000) -> object:
     import cv2
 
     return cv2.ORB_create(
-        nfeatures=n_features, scaleFactor=1.2, nlevels=8, edgeThreshold=19, firstLevel=0, WTA_K=2,
-        scoreType=cv2.ORB_HARRIS_SCORE, patchSize=31, fastThreshold=20,
+        nfeatures=n_features,
+        scaleFactor=1.2,
+        nlevels=8,
+        edgeThreshold=19,
+        firstLevel=0,
+        WTA_K=2,
+        scoreType=cv2.ORB_HARRIS_SCORE,
+        patchSize=31,
+        fastThreshold=20,
     )
 
 
@@ -273,9 +280,14 @@ def build_vocabulary(
     # A node with one descriptor has no children: it is a leaf even above level L.
     n = len(parent)
     vocab = Vocabulary(
-        k=k, L=levels, scoring=SCORING_L1, weighting=WEIGHTING_TF_IDF,
-        parent=np.asarray(parent, np.int64), is_leaf=np.asarray(leaf, bool),
-        descriptors=np.packbits(np.asarray(centroid, np.uint8), axis=1), weights=np.zeros(n),
+        k=k,
+        L=levels,
+        scoring=SCORING_L1,
+        weighting=WEIGHTING_TF_IDF,
+        parent=np.asarray(parent, np.int64),
+        is_leaf=np.asarray(leaf, bool),
+        descriptors=np.packbits(np.asarray(centroid, np.uint8), axis=1),
+        weights=np.zeros(n),
     )
     # idf from the words the finished tree assigns (the same greedy descent ORB-SLAM3 does at run
     # time), not from the clustering labels, so that training and use agree.
@@ -292,8 +304,16 @@ def build_vocabulary(
             f"vocab: {n} nodes, {int(vocab.is_leaf.sum())} words from {total} descriptors of {n_docs} images "
             f"in {time.perf_counter() - t0:.1f} s"
         )
-    return Vocabulary(vocab.k, vocab.L, vocab.scoring, vocab.weighting, vocab.parent, vocab.is_leaf,
-                      vocab.descriptors, weights)
+    return Vocabulary(
+        vocab.k,
+        vocab.L,
+        vocab.scoring,
+        vocab.weighting,
+        vocab.parent,
+        vocab.is_leaf,
+        vocab.descriptors,
+        weights,
+    )
 
 
 def transform(vocab: Vocabulary, descriptors: NDArray[np.uint8]) -> NDArray[np.int64]:
@@ -417,8 +437,22 @@ def build_from_inputs(
 #: Real photographs shipped inside scikit-image (no download) that the default vocabulary is
 #: trained on: people, animals, objects, textures, microscopy and astronomy, for diverse words.
 SKIMAGE_PHOTOS: tuple[str, ...] = (
-    "astronaut", "brick", "camera", "cat", "chelsea", "clock", "coffee", "coins", "grass",
-    "gravel", "horse", "hubble_deep_field", "immunohistochemistry", "moon", "rocket", "cell",
+    "astronaut",
+    "brick",
+    "camera",
+    "cat",
+    "chelsea",
+    "clock",
+    "coffee",
+    "coins",
+    "grass",
+    "gravel",
+    "horse",
+    "hubble_deep_field",
+    "immunohistochemistry",
+    "moon",
+    "rocket",
+    "cell",
 )
 
 

@@ -1,0 +1,493 @@
+"""ORB-SLAM3 (monocular) through the ``pyorbslam3`` bindings, with softpipe's own vocabulary.
+
+What the backend does for one camera:
+
+1. Writes an ORB-SLAM3 settings file (OpenCV YAML, the ``Camera.*`` / ``ORBextractor.*`` keys of
+   ORB-SLAM3's settings parser) from the intrinsics and the parameters, and always passes a local
+   vocabulary file (``pyorbslam3.vocabulary_path()`` would download the stock one: never called).
+2. Feeds the frames with timestamps ``frame / fps`` and records per frame the tracking state, the
+   pose ``T_slam_C`` (``TrackResult.pose_wc``: camera in the map's world frame) and the number of
+   tracked map points.
+3. Follows ORB-SLAM3's maps. ORB-SLAM3 writes its Atlas events to stdout; the backend redirects
+   the process's stdout file descriptor to a log while it runs (library code must not print) and
+   reads ``Creation of new map with id``, ``Reseting active map`` and ``Change to map with id``
+   from it, frame by frame. Each new map or reset starts a new *map segment* (``map_id``); the
+   track keeps the segment holding the trajectory start and flags frames of the other segments
+   ``other_map`` (their poses live in unrelated world frames and are never mixed in).
+4. After shutdown, refines the poses with ORB-SLAM3's own full-trajectory export
+   (``save_trajectory_euroc``: every frame re-expressed through its reference keyframe's final,
+   bundle-adjusted pose; timestamps in ns), when the exported map is the kept one. The export's
+   world frame differs from the tracker's by a similarity, which is fitted (Umeyama) on the frames
+   both hold, so frames the export skips keep a consistent tracker pose.
+5. ``runs > 1`` repeats the whole run (ORB-SLAM3 is multi-threaded and not deterministic), reports
+   the spread of tracked fractions and keeps the run with most ``ok`` frames in the kept map
+   (ties: fewest map segments) -- a rule that never looks at ground truth.
+
+Why tracking was lost 10-50 frames after the robot started bending (docs/slam-backends.md has
+the measurements): not the settings or the vocabulary, but the feeding rate. ORB-SLAM3's monocular
+tracker only inserts a keyframe while local mapping is idle; fed as fast as it tracks (about 30
+frames/s on two shared cores), local mapping never is, so the map kept the two keyframes of its
+initialisation. The tip camera's rotation-dominated sweep then left that map and the tracked
+points ran out. Feeding frames at ``pace_fps`` (15/s by default, as ORB-SLAM3's own examples pace
+at the camera rate) lets keyframes in: one every 4-10 frames, and every frame stays tracked. More
+features (2000, FAST 12/5) made it worse here: the tracker got slower than the pace.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import re
+import sys
+import tempfile
+import time
+from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from softpipe.errors import ArgumentError, SlamError, VocabularyError
+from softpipe.slam.base import (
+    CameraTrack,
+    IntrinsicsLike,
+    check_intrinsics,
+    check_params,
+    empty_poses,
+    to_gray,
+)
+from softpipe.slam.vocab import DEFAULT_VOCABULARY
+
+NAME = "orbslam3"
+
+#: Parameters of the ``estimate.orbslam3`` group (params.yaml) and their defaults.
+DEFAULTS: dict[str, Any] = {
+    "vocabulary": None,  # path of a DBoW2 text vocabulary; None = softpipe's default
+    "fps": 30.0,  # camera frame rate, Hz (ORB-SLAM3 uses it for keyframe spacing)
+    "n_features": 1000,
+    "scale_factor": 1.2,
+    "n_levels": 8,
+    "ini_th_fast": 20,
+    "min_th_fast": 7,
+    "runs": 1,  # repeat the SLAM run this many times and keep one (see module docstring)
+    "trajectory_start": 0,  # frame index where the trajectory starts (t0): its map is kept
+    "refine": True,  # refine poses with ORB-SLAM3's final trajectory export
+    # Feed frames no faster than this many per second (0: as fast as the tracker goes). ORB-SLAM3's
+    # monocular tracker refuses new keyframes while local mapping is busy; fed faster than local
+    # mapping keeps up, the map stops growing and tracking dies once the view leaves it.
+    "pace_fps": 15.0,
+}
+
+_STATE = {
+    "SYSTEM_NOT_READY": "not_initialized",
+    "NO_IMAGES_YET": "not_initialized",
+    "NOT_INITIALIZED": "not_initialized",
+    "OK": "ok",
+    "OK_KLT": "ok",
+    "RECENTLY_LOST": "recently_lost",
+    "LOST": "lost",
+}
+_NEW_MAP = re.compile(r"Creation of new map with id: *(\d+)")
+_CHANGE_MAP = re.compile(r"Change to map with id: *(\d+)")
+_RESET = re.compile(r"Reseting active map|System Reseting")
+
+
+def _real(x: object) -> str:
+    """A float that OpenCV's YAML reader takes as real: ``repr`` always has a '.' or an exponent
+    (``0`` would be read as an integer and refused by ORB-SLAM3's ``Camera.k1`` check)."""
+    return repr(float(x))  # type: ignore[arg-type]
+
+
+def settings_yaml(
+    width: int, height: int, K: NDArray[np.float64], dist: NDArray[np.float64], p: Mapping[str, Any]
+) -> str:
+    """ORB-SLAM3 settings (OpenCV YAML 1.0, ``Camera.*`` keys) for a pinhole radial-tangential camera.
+
+    ``dist`` holds OpenCV's ``(k1, k2, p1, p2[, k3])``; higher-order terms are refused because
+    ORB-SLAM3's pinhole model has no place for them.
+    """
+    d = np.zeros(5)
+    if dist.size > 5 and np.any(dist[5:] != 0):
+        raise ArgumentError(
+            f"intrinsics.dist: {dist.size} coefficients with non-zero terms beyond k3; ORB-SLAM3's pinhole "
+            "model takes k1, k2, p1, p2, k3 only"
+        )
+    d[: min(5, dist.size)] = dist[:5]
+    lines = [
+        "%YAML:1.0",
+        'Camera.type: "PinHole"',
+        f"Camera.fx: {_real(K[0, 0])}",
+        f"Camera.fy: {_real(K[1, 1])}",
+        f"Camera.cx: {_real(K[0, 2])}",
+        f"Camera.cy: {_real(K[1, 2])}",
+        f"Camera.k1: {_real(d[0])}",
+        f"Camera.k2: {_real(d[1])}",
+        f"Camera.p1: {_real(d[2])}",
+        f"Camera.p2: {_real(d[3])}",
+        f"Camera.k3: {_real(d[4])}",
+        f"Camera.width: {int(width)}",
+        f"Camera.height: {int(height)}",
+        f"Camera.fps: {_real(p['fps'])}",
+        "Camera.RGB: 0",  # softpipe passes grayscale
+        f"ORBextractor.nFeatures: {int(p['n_features'])}",
+        f"ORBextractor.scaleFactor: {_real(p['scale_factor'])}",
+        f"ORBextractor.nLevels: {int(p['n_levels'])}",
+        f"ORBextractor.iniThFAST: {int(p['ini_th_fast'])}",
+        f"ORBextractor.minThFAST: {int(p['min_th_fast'])}",
+        "Viewer.KeyFrameSize: 0.05",
+        "Viewer.KeyFrameLineWidth: 1.0",
+        "Viewer.GraphLineWidth: 0.9",
+        "Viewer.PointSize: 2.0",
+        "Viewer.CameraSize: 0.08",
+        "Viewer.CameraLineWidth: 3.0",
+        "Viewer.ViewpointX: 0.0",
+        "Viewer.ViewpointY: -0.7",
+        "Viewer.ViewpointZ: -1.8",
+        "Viewer.ViewpointF: 500.0",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _check(p: dict[str, Any]) -> dict[str, Any]:
+    for key, lo in (("fps", 0.0), ("scale_factor", 1.0)):
+        if not float(p[key]) > lo:
+            raise ArgumentError(f"estimate.orbslam3.{key}: found {p[key]}; expected > {lo}")
+    for key, lo in (
+        ("n_features", 100),
+        ("n_levels", 1),
+        ("ini_th_fast", 1),
+        ("min_th_fast", 1),
+        ("runs", 1),
+    ):
+        if int(p[key]) < lo:
+            raise ArgumentError(f"estimate.orbslam3.{key}: found {p[key]}; expected an integer >= {lo}")
+    if int(p["min_th_fast"]) > int(p["ini_th_fast"]):
+        raise ArgumentError(
+            f"estimate.orbslam3.min_th_fast: found {p['min_th_fast']} > ini_th_fast {p['ini_th_fast']}; "
+            "expected min_th_fast <= ini_th_fast"
+        )
+    voc = Path(p["vocabulary"]) if p["vocabulary"] else DEFAULT_VOCABULARY
+    if not voc.is_file():
+        raise VocabularyError(
+            f"estimate.orbslam3.vocabulary: {voc} does not exist; expected a DBoW2 text file"
+        )
+    with voc.open("rb") as f:
+        head = f.readline(64).split()
+    if len(head) != 4 or not all(h.isdigit() for h in head):
+        raise VocabularyError(
+            f"estimate.orbslam3.vocabulary: {voc} starts with {b' '.join(head)!r}; expected a DBoW2 text "
+            "header 'k L scoring weighting' (binary vocabularies are not supported)"
+        )
+    p["vocabulary"] = voc
+    return p
+
+
+@contextlib.contextmanager
+def _stdout_to(path: Path) -> Iterator[None]:
+    """Send the process's stdout and stderr (file descriptors 1 and 2) to ``path`` meanwhile.
+
+    ORB-SLAM3 reports to std::cout/std::cerr from C++; redirecting the descriptors is the only
+    way to keep a library quiet and to read its Atlas events.
+    """
+    libc = ctypes.CDLL(None)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o600)
+    try:
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        yield
+    finally:
+        libc.fflush(None)
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for f in (*saved, fd):
+            os.close(f)
+
+
+def _umeyama(
+    src: NDArray[np.float64], dst: NDArray[np.float64]
+) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
+    """Similarity (s, R, t) minimising ||dst - (s R src + t)||, points (n, 3) (Umeyama 1991)."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var = float((a**2).sum() / len(src))
+    s = float(np.trace(np.diag(S) @ D) / var) if var > 0 else 1.0
+    return s, R, mu_d - s * R @ mu_s
+
+
+def _read_euroc(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """ORB-SLAM3's EuRoC export: rows ``t_ns tx ty tz qx qy qz qw`` -> (t_s (n,), T (n, 4, 4))."""
+    from scipy.spatial.transform import Rotation
+
+    if not path.is_file() or path.stat().st_size == 0:
+        return np.zeros(0), np.zeros((0, 4, 4))
+    rows = np.loadtxt(path, ndmin=2)
+    if rows.shape[1] != 8:
+        raise SlamError(f"{path}: ORB-SLAM3 trajectory export has {rows.shape[1]} columns; expected 8")
+    T = np.tile(np.eye(4), (len(rows), 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()  # scipy takes (x, y, z, w)
+    T[:, :3, 3] = rows[:, 1:4]
+    return rows[:, 0] * 1e-9, T
+
+
+class OrbSlam3Backend:
+    """Monocular ORB-SLAM3. ``run`` returns a :class:`CameraTrack` (see the module docstring)."""
+
+    name = NAME
+
+    def run(
+        self, frames: Iterable[tuple[int, np.ndarray]], intrinsics: IntrinsicsLike, params: Mapping[str, Any]
+    ) -> CameraTrack:
+        """Track the frames; ``params`` is the ``estimate.orbslam3`` group (keys of :data:`DEFAULTS`).
+
+        With ``runs > 1`` the frames are held in memory (grayscale) to be replayed.
+        """
+        p = _check(check_params(NAME, params, DEFAULTS))
+        width, height, K, dist = check_intrinsics(intrinsics)
+        runs = int(p["runs"])
+        source: Iterable[tuple[int, NDArray[np.uint8]]] = (
+            (int(i), to_gray(NAME, int(i), img, width, height)) for i, img in frames
+        )
+        if runs > 1:
+            source = list(source)
+        results = [self._run_once(source, width, height, K, dist, p) for _ in range(runs)]
+        fractions = [float(np.mean(r.state == "ok")) if len(r) else 0.0 for r in results]
+        best = max(
+            range(runs),
+            key=lambda i: (int(np.sum(results[i].state == "ok")), -int(results[i].info["map_segments"])),
+        )
+        chosen = results[best]
+        info = dict(chosen.info)
+        info["runs"] = {
+            "count": runs,
+            "chosen": best,
+            "rule": "most frames ok in the map holding the trajectory start; ties: fewest map segments",
+            "tracked_fraction": fractions,
+            "tracked_fraction_spread": float(np.max(fractions) - np.min(fractions)),
+        }
+        return CameraTrack(
+            NAME,
+            chosen.frame,
+            chosen.T_slam_C,
+            chosen.state,
+            chosen.tracked_points,
+            chosen.map_id,
+            chosen.map_points,
+            chosen.keyframe,
+            info,
+        )
+
+    def _run_once(
+        self,
+        frames: Iterable[tuple[int, NDArray[np.uint8]]],
+        width: int,
+        height: int,
+        K: NDArray[np.float64],
+        dist: NDArray[np.float64],
+        p: dict[str, Any],
+    ) -> CameraTrack:
+        import pyorbslam3
+
+        fps = float(p["fps"])
+        pace = float(p["pace_fps"])
+        idx: list[int] = []
+        states: list[str] = []
+        poses: list[NDArray[np.float64]] = []
+        points: list[int] = []
+        segment: list[int] = []
+        events: list[dict[str, Any]] = []
+        last_points: dict[int, NDArray[np.float64]] = {}
+        timings = {"load_s": 0.0, "track_s": 0.0, "shutdown_s": 0.0}
+        with tempfile.TemporaryDirectory(prefix="softpipe-orbslam3-") as tmp_name:
+            tmp = Path(tmp_name)
+            settings = tmp / "settings.yaml"
+            settings.write_text(settings_yaml(width, height, K, dist, p))
+            log = tmp / "orbslam3.log"
+            with _stdout_to(log), log.open("r", errors="replace") as reader:
+                t0 = time.perf_counter()
+                try:
+                    slam = pyorbslam3.Slam(p["vocabulary"], settings, pyorbslam3.Sensor.MONOCULAR, False)
+                except Exception as err:  # the C++ side raises plain RuntimeErrors
+                    raise SlamError(f"ORB-SLAM3 could not start with {p['vocabulary']}: {err}") from err
+                timings["load_s"] = time.perf_counter() - t0
+                text = reader.read()
+                if "Vocabulary loading failure" in text or "Wrong path to vocabulary" in text:
+                    slam.shutdown()
+                    raise VocabularyError(
+                        f"{p['vocabulary']}: ORB-SLAM3 refused the vocabulary ({text.strip()[-200:]})"
+                    )
+                seg = 0
+                try:
+                    t0 = time.perf_counter()
+                    for i, gray in frames:
+                        if idx and i <= idx[-1]:
+                            raise ArgumentError(
+                                f"{NAME}: frame {i} after frame {idx[-1]}; expected increasing frames"
+                            )
+                        if pace > 0:
+                            # Wall-clock pacing, as ORB-SLAM3's own example programs do.
+                            wait = t0 + len(idx) / pace - time.perf_counter()
+                            if wait > 0:
+                                time.sleep(wait)
+                        res = slam.track_monocular(gray, i / fps)
+                        for line in reader.read().splitlines():
+                            m_new, m_chg = _NEW_MAP.search(line), _CHANGE_MAP.search(line)
+                            if m_new or m_chg or _RESET.search(line):
+                                if states and (m_new or _RESET.search(line)):
+                                    seg += 1  # a new world frame starts with this frame
+                                events.append({"frame": i, "event": line.strip(), "segment": seg})
+                        state = _STATE.get(res.state.name, "lost")
+                        idx.append(i)
+                        states.append(state)
+                        segment.append(seg if state in ("ok", "recently_lost") else -1)
+                        points.append(int(res.num_tracked_points))
+                        if res.pose_valid and state in ("ok", "recently_lost"):
+                            poses.append(np.asarray(res.pose_wc, dtype=np.float64))
+                            if state == "ok":
+                                mp = np.asarray(slam.tracked_map_points(), dtype=np.float64).reshape(-1, 3)
+                                last_points[seg] = mp
+                        else:
+                            poses.append(np.full((4, 4), np.nan))
+                            if state in ("ok", "recently_lost"):
+                                states[-1] = "lost"
+                                segment[-1] = -1
+                    timings["track_s"] = time.perf_counter() - t0
+                finally:
+                    t0 = time.perf_counter()
+                    slam.shutdown()
+                    timings["shutdown_s"] = time.perf_counter() - t0
+                export = tmp / "trajectory_euroc.txt"
+                kf_export = tmp / "keyframes_euroc.txt"
+                if idx:
+                    slam.save_trajectory_euroc(str(export))
+                    slam.save_keyframe_trajectory_euroc(str(kf_export))
+                log_tail = (text + reader.read())[-4000:]
+            t_exp, T_exp = _read_euroc(export)
+            t_kf, _ = _read_euroc(kf_export)
+        return self._assemble(
+            np.asarray(idx, np.int64),
+            states,
+            poses,
+            points,
+            np.asarray(segment, np.int64),
+            last_points,
+            t_exp,
+            T_exp,
+            t_kf,
+            events,
+            timings,
+            log_tail,
+            p,
+            settings_text=settings_yaml(width, height, K, dist, p),
+        )
+
+    def _assemble(
+        self,
+        frame: NDArray[np.int64],
+        states: list[str],
+        poses: list[NDArray[np.float64]],
+        points: list[int],
+        segment: NDArray[np.int64],
+        last_points: dict[int, NDArray[np.float64]],
+        t_exp: NDArray[np.float64],
+        T_exp: NDArray[np.float64],
+        t_kf: NDArray[np.float64],
+        events: list[dict[str, Any]],
+        timings: dict[str, float],
+        log_tail: str,
+        p: dict[str, Any],
+        settings_text: str,
+    ) -> CameraTrack:
+        n = len(frame)
+        fps = float(p["fps"])
+        state = np.asarray(states, dtype="<U16") if n else np.zeros(0, "<U16")
+        T = np.asarray(poses).reshape(n, 4, 4) if n else empty_poses(0)
+        # Keep the segment holding the trajectory start: the first posed frame at or after it (or,
+        # when the start itself was never tracked, the segment tracked nearest before it).
+        posed = segment >= 0
+        start = int(p["trajectory_start"])
+        after = np.flatnonzero(posed & (frame >= start))
+        before = np.flatnonzero(posed & (frame < start))
+        kept = int(segment[after[0]]) if after.size else int(segment[before[-1]]) if before.size else -1
+        other = posed & (segment != kept)
+        state = state.copy()
+        state[other] = "other_map"
+        T = T.copy()
+        T[other] = np.nan
+        in_map = segment == kept
+        refined = 0
+        info_refine: dict[str, Any] = {"used": False}
+        map_points = last_points.get(kept)
+        if p["refine"] and t_exp.size and kept >= 0:
+            # Export timestamps are frame / fps in ns, printed with 6 significant digits by
+            # ORB-SLAM3: match to the nearest frame within a third of a frame period.
+            f_exp = t_exp * fps
+            nearest = np.rint(f_exp).astype(np.int64)
+            good = np.abs(f_exp - nearest) < 1 / 3
+            pos = np.searchsorted(frame, nearest)
+            pos = np.clip(pos, 0, max(n - 1, 0))
+            match = good & (frame[pos] == nearest) & in_map[pos]
+            rows, fidx = np.flatnonzero(match), pos[match]
+            info_refine = {
+                "used": False,
+                "export_frames": int(t_exp.size),
+                "matched_in_kept_map": int(rows.size),
+            }
+            # Use the export only when it is the kept map (ORB-SLAM3 exports its biggest map).
+            if rows.size >= max(3, 0.5 * int(in_map.sum())):
+                s, R, t = _umeyama(T_exp[rows, :3, 3], T[fidx, :3, 3])
+                new = T_exp[rows].copy()
+                new[:, :3, :3] = R @ T_exp[rows, :3, :3]  # the similarity's scale acts on positions only
+                new[:, :3, 3] = s * (R @ T_exp[rows, :3, 3].T).T + t
+                resid = np.linalg.norm(new[:, :3, 3] - T[fidx, :3, 3], axis=1)
+                T[fidx] = new
+                refined = int(rows.size)
+                info_refine = {
+                    **info_refine,
+                    "used": True,
+                    "sim3_scale": s,
+                    "tracker_vs_refined_rms": float(np.sqrt(np.mean(resid**2))),
+                }
+        keyframe = np.zeros(n, bool)
+        if t_kf.size and n:
+            kf = np.rint(t_kf * fps).astype(np.int64)
+            keyframe = np.isin(frame, kf) & in_map
+        map_id = np.where(in_map | other, segment, -1)
+        info = {
+            "version": _version(),
+            "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in p.items()},
+            "settings_yaml": settings_text,
+            "vocabulary": str(p["vocabulary"]),
+            "timings": {
+                **timings,
+                "frames_per_s": (n / timings["track_s"]) if timings["track_s"] > 0 else 0.0,
+            },
+            "resets": sum(1 for e in events if _RESET.search(e["event"])),
+            "maps": events,
+            "map_segments": int(segment.max(initial=-1) + 1),
+            "kept_segment": kept,
+            "refined_frames": refined,
+            "refine": info_refine,
+            "log_tail": log_tail,
+        }
+        return CameraTrack(
+            NAME, frame, T, state, np.asarray(points, np.int64), map_id, map_points, keyframe, info
+        )
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return f"pyorbslam3 {version('pyorbslam3')}"
+    except PackageNotFoundError:  # pragma: no cover - imported from a source tree
+        return "pyorbslam3 (unknown version)"
