@@ -142,7 +142,12 @@ def test_write_then_read_back_and_opencv_reads_it(tmp_path: Path) -> None:
 
 def test_equidistant_roundtrip(tmp_path: Path) -> None:
     intr = Intrinsics(
-        640, 480, np.array([[400.0, 0, 320], [0, 401, 240], [0, 0, 1]]), [0.1, 0, 0, 0], "equidistant", ""
+        640,
+        480,
+        np.array([[400.0, 0, 320], [0, 401, 240], [0, 0, 1]]),
+        np.array([0.1, 0, 0, 0]),
+        "equidistant",
+        "",
     )
     back = read_intrinsics(write_intrinsics(tmp_path / "i.yaml", intr))
     assert back.model == "equidistant"
@@ -163,7 +168,7 @@ def test_fit_binned_mode_scales_k_and_says_so() -> None:
     half, note = fit_to_video(intr, 960, 540)
     assert note is not None and "1920x1080 scaled by 1/2" in note and "960x540" in note
     np.testing.assert_allclose(
-        half.K, [[FX / 2, 0, (CX + 0.5) / 2 - 0.5], [0, FY / 2, (CY + 0.5) / 2 - 0.5], [0, 0, 1]]
+        half.K, np.array([[FX / 2, 0, (CX + 0.5) / 2 - 0.5], [0, FY / 2, (CY + 0.5) / 2 - 0.5], [0, 0, 1]])
     )
     np.testing.assert_array_equal(half.dist, DIST)
     # Known answer another way: a point projected at full resolution lands, after 2x2 binning

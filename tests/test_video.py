@@ -100,7 +100,7 @@ def test_written_mp4_roundtrips_frame_count_and_pts(written: tuple[Path, np.ndar
 def test_index_sorts_reordered_b_frames(written: tuple[Path, np.ndarray]) -> None:
     path, _ = written
     with av.open(str(path)) as c:
-        demux_order = [p.pts for p in c.demux(video=0) if p.size]
+        demux_order = [int(p.pts) for p in c.demux(video=0) if p.size and p.pts is not None]
     assert demux_order != sorted(demux_order)  # libx264 wrote B-frames: decode order != display order
     np.testing.assert_array_equal(index_video(path).pts, sorted(demux_order))
 
@@ -316,6 +316,7 @@ def test_bag_raw_image_decodes_rgb8_to_bgr(image_bag: Path) -> None:
 def test_bag_compressed_image_decodes(image_bag: Path) -> None:
     (msg,) = _raw_messages(image_bag, "/compressedimage")
     expected = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+    assert expected is not None
     ((_, bgr),) = list(iter_bag_frames(image_bag, "/compressedimage", gray=False))
     np.testing.assert_array_equal(bgr, expected)
     ix = index_bag_images(image_bag, "/compressedimage")
