@@ -96,13 +96,13 @@ class CameraTrack:
         if np.any(posed & ~finite):
             i = int(np.flatnonzero(posed & ~finite)[0])
             raise ArgumentError(
-                f"CameraTrack: frame {int(frame[i])} has state {state[i]!r} but a non-finite pose; "
+                f"CameraTrack: frame {int(frame[i])} has state {str(state[i])!r} but a non-finite pose; "
                 "expected a finite pose for states ok/recently_lost"
             )
         if np.any(~posed & ~np.isnan(T).all(axis=(1, 2))):
             i = int(np.flatnonzero(~posed & ~np.isnan(T).all(axis=(1, 2)))[0])
             raise ArgumentError(
-                f"CameraTrack: frame {int(frame[i])} has state {state[i]!r} and a pose; expected NaN"
+                f"CameraTrack: frame {int(frame[i])} has state {str(state[i])!r} and a pose; expected NaN"
             )
         for name in ("tracked_points", "map_id"):
             arr = np.asarray(getattr(self, name))
