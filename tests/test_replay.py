@@ -75,7 +75,7 @@ def test_euroc_file(tmp_path: Path) -> None:
 
 
 def test_missing_trajectory_param() -> None:
-    with pytest.raises(ConfigError, match="estimate.replay.trajectory: missing"):
+    with pytest.raises(ConfigError, match=r"estimate\.replay\.trajectory: missing"):
         get_backend("replay").run([], None, {})
 
 
@@ -99,5 +99,5 @@ def test_frame_times_too_short(tmp_path: Path) -> None:
 
 def test_negative_tolerance(tmp_path: Path) -> None:
     f = _write_tum(tmp_path / "cam.tum", np.array([0.0]), _poses(1))
-    with pytest.raises(ArgumentError, match="tolerance_s: found -1.0"):
+    with pytest.raises(ArgumentError, match=r"tolerance_s: found -1\.0"):
         get_backend("replay").run([(0, None)], None, {"trajectory": f, "tolerance_s": -1.0})
