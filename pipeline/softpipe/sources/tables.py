@@ -140,8 +140,12 @@ MOCAP = register(
             Column("body", "string", "rigid-body name (Motive) or topic (ROS)"),
             Column("sample", "int64", "0-based sample index in the source file"),
             Column("t_ns", "int64", "sample time on the motion-capture clock", "ns"),
-            *_pose_columns("", "of the body B in the mocap world W"),
-            Column("valid", "bool", "false for occluded / missing samples (pose columns NaN)"),
+            # Untracked samples keep their row; Arrow stores their NaN pose as null (NaN in pandas).
+            *(
+                Column(c.name, c.dtype, c.description + " (null)", c.unit, nullable=True)
+                for c in _pose_columns("", "of the body B in the mocap world W")
+            ),
+            Column("valid", "bool", "false for occluded / missing samples (pose columns NaN / null)"),
         ),
     )
 )
@@ -156,8 +160,12 @@ GROUNDTRUTH = register(
             Column("camera", "string", "camera name from trial.yaml"),
             Column("frame", "int64", "0-based video frame index"),
             Column("t_ns", "int64", "frame time on the reference clock", "ns"),
-            *_pose_columns("", "of the camera C in the robot base S0"),
-            Column("valid", "bool", "false outside the mocap span or inside a long gap"),
+            # Frames without ground truth keep their row; their NaN pose is stored as null.
+            *(
+                Column(c.name, c.dtype, c.description + " (null)", c.unit, nullable=True)
+                for c in _pose_columns("", "of the camera C in the robot base S0")
+            ),
+            Column("valid", "bool", "false outside the mocap span or inside a long gap (pose NaN / null)"),
         ),
     )
 )
