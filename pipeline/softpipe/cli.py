@@ -343,7 +343,35 @@ def vocab_build(
 
     Example: softpipe vocab build lab_videos/ --out voc.txt --k 10 --levels 4
     """
-    _not_built("vocab build")
+    from softpipe.slam.vocab import build_from_inputs, stderr_progress
+
+    voc = build_from_inputs(inputs, out, k=k, levels=levels, progress=stderr_progress)
+    typer.echo(f"{out}: k={voc.k} L={voc.L} nodes={voc.n_nodes} words={voc.n_words}")
+
+
+@vocab_app.command("info")
+def vocab_info(
+    path: Annotated[Path | None, typer.Argument(help="Vocabulary file (default: the shipped one).")] = None,
+) -> None:
+    """Print a DBoW2 text vocabulary's header, node and word counts and idf range as JSON.
+
+    Example: softpipe vocab info voc.txt
+    """
+    import json
+
+    from softpipe.slam.vocab import DEFAULT_VOCABULARY, read_text
+
+    target = path or DEFAULT_VOCABULARY
+    voc = read_text(target)
+    w = voc.weights[voc.is_leaf]
+    full = sum(voc.k**i for i in range(1, voc.L + 1))
+    summary = {
+        "path": str(target), "k": voc.k, "L": voc.L, "scoring": voc.scoring, "weighting": voc.weighting,
+        "nodes": voc.n_nodes, "words": voc.n_words, "complete": voc.n_nodes == full,
+        "idf_min": float(w.min()) if w.size else None, "idf_max": float(w.max()) if w.size else None,
+        "bytes": target.stat().st_size,
+    }  # fmt: skip
+    typer.echo(json.dumps(summary))
 
 
 @schemas_app.command("export")
