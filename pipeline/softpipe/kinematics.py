@@ -223,6 +223,14 @@ def _check_positive(name: str, value: float) -> float:
     return v
 
 
+def _check_arc_length(q: FloatArray, rest_length_m: float) -> None:
+    if q.size and np.min(q[..., 2]) <= -rest_length_m:
+        raise ArgumentError(
+            f"q[..., 2] (δL): found {float(np.min(q[..., 2]))!r}, expected δL > -L0 = {-rest_length_m!r} "
+            "(the arc length L0 + δL must be > 0)"
+        )
+
+
 def _arc_transform(
     q: FloatArray, rest_length_m: float, delta_radius_m: float, fraction: float, jacobian: bool
 ) -> tuple[FloatArray, FloatArray]:
@@ -248,6 +256,7 @@ def segment_transform(q: ArrayLike, length_m: float, delta_radius_m: float) -> F
     arr = _check_q("q", q)
     L0 = _check_positive("length_m", length_m)
     d = _check_positive("delta_radius_m", delta_radius_m)
+    _check_arc_length(arr, L0)
     return _arc_transform(arr, L0, d, 1.0, jacobian=False)[0]
 
 
@@ -261,6 +270,7 @@ def segment_transform_jacobian(
     arr = _check_q("q", q)
     L0 = _check_positive("length_m", length_m)
     d = _check_positive("delta_radius_m", delta_radius_m)
+    _check_arc_length(arr, L0)
     return _arc_transform(arr, L0, d, 1.0, jacobian=True)
 
 
@@ -428,6 +438,7 @@ def camera_transform_jacobian(q: ArrayLike, robot: Robot, camera_index: int) -> 
     cam = _check_camera_index(robot, camera_index)
     arr = _check_q("q", q)
     seg = robot.segments[cam.segment]
+    _check_arc_length(arr, seg.length_m)
     T, dT = _arc_transform(arr, seg.length_m, seg.delta_radius_m, cam.arc_length_m / seg.length_m, True)
     return T @ cam.T_mount, dT @ cam.T_mount
 
@@ -438,6 +449,7 @@ def camera_transform(q: ArrayLike, robot: Robot, camera_index: int) -> FloatArra
     cam = _check_camera_index(robot, camera_index)
     arr = _check_q("q", q)
     seg = robot.segments[cam.segment]
+    _check_arc_length(arr, seg.length_m)
     T = _arc_transform(arr, seg.length_m, seg.delta_radius_m, cam.arc_length_m / seg.length_m, False)[0]
     return T @ cam.T_mount
 
@@ -449,7 +461,10 @@ def _check_chain_q(q: ArrayLike, robot: Robot) -> FloatArray:
             f"q: expected shape (..., {robot.n_segments}, 3) (frames, segments, (Δx, Δy, δL)), "
             f"found {arr.shape}"
         )
-    return _check_q("q", arr)
+    arr = _check_q("q", arr)
+    for i, seg in enumerate(robot.segments):
+        _check_arc_length(arr[..., i, :], seg.length_m)
+    return arr
 
 
 def _chain(q: FloatArray, robot: Robot) -> FloatArray:
