@@ -25,6 +25,7 @@ import csv
 import io
 import math
 import re
+import warnings as pywarnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import datetime
@@ -341,6 +342,12 @@ def _read_block(
         where = f"line {line}" if line else "data block"
         hint = " (truncated file?)" if actual < expected else ""
         raise _err(path, where, f"row has {actual} fields, expected {expected}{hint}: {text[:80]!r}")
+    if table is None and "Empty CSV" in failure:
+        raise _err(
+            path,
+            f"line {first_data_line}",
+            "no data rows after the column header; expected one row per frame",
+        )
     if table is None:
         m = re.search(r"column #(\d+).*invalid value '([^']*)'", failure)
         if m is None:
@@ -606,7 +613,7 @@ def read_motive_csv(path: Path | str) -> MocapData:
 
     bodies: dict[str, BodyTrack] = {}
     for x, pos, rot, err in raw_rigid:
-        present: NDArray[np.bool_] = np.isfinite(pos).all(axis=1) & np.isfinite(rot).all(axis=1)
+        present = np.asarray(np.isfinite(pos).all(axis=1) & np.isfinite(rot).all(axis=1), dtype=np.bool_)
         partial = ~present & (np.isfinite(pos).any(axis=1) | np.isfinite(rot).any(axis=1))
         if np.any(partial):
             warnings.append(
@@ -647,7 +654,7 @@ def read_motive_csv(path: Path | str) -> MocapData:
     for x, pos, quality in raw_markers:
         kind: MarkerKind = "rigid_body_marker" if x.kind == _RB_MARKER else "marker"
         key = x.name if x.name not in markers else f"{x.name} ({kind})"
-        mpresent: NDArray[np.bool_] = np.isfinite(pos).all(axis=1)
+        mpresent = np.asarray(np.isfinite(pos).all(axis=1), dtype=np.bool_)
         markers[key] = MarkerTrack(
             name=x.name,
             t_ns=t_ns,
@@ -705,7 +712,7 @@ def _frame_numbers(label: str, t_ns: NDArray[np.int64], rate_hz: float) -> NDArr
     frames = np.rint(t_ns * (rate_hz / 1e9)).astype(np.int64)
     off = np.abs(t_ns - frames * (1e9 / rate_hz))
     if off.size and off.max() > 1000.0:
-        k = int(np.argmax(off))
+        k = int(np.flatnonzero(off > 1000.0)[0])
         raise ArgumentError(
             f"{label}: t_ns[{k}] = {t_ns[k]} is {off[k]:.0f} ns off the {rate_hz:g} Hz frame grid; "
             "expected t_ns = frame * 1e9 / rate_hz"
@@ -797,7 +804,11 @@ def write_motive_csv(
         else:
             rot = np.full((n, 3), np.nan)
             if np.any(ok):
-                seq = Rotation.from_quat(body.pose[ok][:, [4, 5, 6, 3]]).as_euler(rot_type, degrees=True)
+                with pywarnings.catch_warnings():
+                    # At gimbal lock scipy picks one of the equivalent angle triples and warns; any of
+                    # them is a faithful rotation, which is all the file has to hold.
+                    pywarnings.filterwarnings("ignore", message="Gimbal lock detected")
+                    seq = Rotation.from_quat(body.pose[ok][:, [4, 5, 6, 3]]).as_euler(rot_type, degrees=True)
                 for s, axis_name in enumerate(rot_type):
                     rot[ok, "XYZ".index(axis_name)] = seq[:, s]
             rot_axes = "XYZ"

@@ -156,8 +156,8 @@ class _Bag:
             total_promised = sum(c.msgcount for c in connections)
             raise RosbagError(
                 f"{self.label}: the bag's metadata promises {total_promised} messages on the topics read "
-                f"but its files yield {total_got} (topic {topic}: {got} of {promised}); the metadata does not "
-                "match the storage files (open the .mcap/.db3 file directly, or re-index the bag)"
+                f"but its files yield {total_got} (topic {topic}: {got} of {promised}); the metadata does "
+                "not match the storage files (open the .mcap/.db3 file directly, or re-index the bag)"
             )
 
     def deserialize(self, raw: Any, msgtype: str, where: str) -> Any:
@@ -266,9 +266,10 @@ def read_rosbag_poses(path: BagPath, topics: Sequence[str] | None = None) -> Moc
 
     Body names: the topic for PoseStamped / PoseWithCovarianceStamped / TransformStamped / Odometry,
     and ``topic:child_frame`` for tf2_msgs/TFMessage (one body per child frame). Each track is
-    sorted by time; t_ns is the header stamp (ns since the Unix epoch), or the record time where the stamp is zero (reported in
-    ``warnings``). A zero or non-finite quaternion, or non-finite translation, makes an invalid
-    sample (NaN row). ``rate_hz`` is the lowest over bodies of 1 / median stamp step.
+    sorted by time; t_ns is the header stamp (ns since the Unix epoch), or the record time where
+    the stamp is zero (reported in ``warnings``). A zero or non-finite quaternion, or a non-finite
+    translation, makes an invalid sample (NaN row). ``rate_hz`` is the lowest over bodies of
+    1 / median stamp step.
     """
     with _Bag(path) as bag:
         conns = _select(bag, topics, POSE_TYPES, "pose")
