@@ -115,10 +115,13 @@ def test_90khz_time_base_pts_exact_and_times_within_half_tick(tmp_path: Path) ->
     assert np.abs(ix.t_camera_ns - t).max() <= 1e9 / 90_000 / 2
 
 
-def test_write_video_is_deterministic(tmp_path: Path) -> None:
+@pytest.mark.parametrize("threads", [1, 2])
+def test_write_video_is_deterministic(tmp_path: Path, threads: int) -> None:
     t = times(12)
-    a = write_video(tmp_path / "a.mp4", ramp_frames(12, color=True), t)
-    b = write_video(tmp_path / "b.mp4", ramp_frames(12, color=True), t)
+    frames = [np.roll(f, 3 * i, axis=1) for i, f in enumerate(ramp_frames(12, w=128, h=96, color=True))]
+    frames = [f + np.arange(128, dtype=np.uint8)[None, :, None] for f in frames]  # some texture
+    a = write_video(tmp_path / "a.mp4", frames, t, threads=threads)
+    b = write_video(tmp_path / "b.mp4", frames, t, threads=threads)
     assert a.read_bytes() == b.read_bytes()
 
 
@@ -263,6 +266,7 @@ def test_write_timestamps_file_bad_input(tmp_path: Path) -> None:
         ([np.zeros((48, 64), np.uint8), np.zeros((48, 66), np.uint8)], times(2), {}, r"frames\[1\]: shape"),
         (ramp_frames(2), times(2), {"time_base": Fraction(1, 1000)}, "time_base: expected 1/90000"),
         (ramp_frames(2), times(2), {"crf": 60}, "crf: expected 0..51"),
+        (ramp_frames(2), times(2), {"threads": 0}, "threads: expected an integer >= 1"),
         (ramp_frames(2), np.array([0.0, 1.0]), {}, "t_ns: expected a non-empty 1-D integer array"),
     ],
 )

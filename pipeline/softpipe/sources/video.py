@@ -510,6 +510,7 @@ def write_video(
     preset: str = "veryfast",
     gop: int | None = None,
     time_base: Fraction = Fraction(1, 1_000_000),
+    threads: int = 1,
 ) -> Path:
     """Write H.264 (libx264, yuv420p) with each frame's PTS taken from ``t_ns``, atomically.
 
@@ -522,9 +523,12 @@ def write_video(
         crf, preset: libx264 quality and speed.
         gop: keyframe interval in frames; default one keyframe per nominal second.
         time_base: 1/90000 or 1/1000000 s (default: µs, as picamera2 timestamps).
+        threads: libx264 frame threads. x264 is deterministic for a fixed thread count, but
+            the bytes differ between counts; keep the default 1 where files must match
+            across machines with different core counts.
 
-    The same input gives the same bytes: one encoder thread, and the muxer and encoder in
-    bit-exact mode (no library version strings or creation times in the file).
+    The same input (and thread count) gives the same bytes: the thread count is pinned and the
+    muxer and encoder run in bit-exact mode (no library version strings or creation times).
     """
     path = Path(path)
     fmt = _CONTAINER_BY_SUFFIX.get(path.suffix.lower())
@@ -534,6 +538,8 @@ def write_video(
         raise ArgumentError(f"time_base: expected 1/90000 or 1/1000000, found {time_base}")
     if not (math.isfinite(fps_nominal) and fps_nominal > 0):
         raise ArgumentError(f"fps_nominal: expected a positive rate, found {fps_nominal}")
+    if not isinstance(threads, int) or threads < 1:
+        raise ArgumentError(f"threads: expected an integer >= 1, found {threads!r}")
     if not 0 <= crf <= 51:
         raise ArgumentError(f"crf: expected 0..51, found {crf}")
     t = np.asarray(t_ns)
@@ -555,7 +561,7 @@ def write_video(
     with atomic_path(path, suffix=path.suffix) as tmp:
         container = av.open(str(tmp), mode="w", format=fmt, options={"fflags": "+bitexact"})
         try:
-            n = _encode_all(container, frames, pts, rate, time_base, crf, preset, keyint)
+            n = _encode_all(container, frames, pts, rate, time_base, crf, preset, keyint, threads)
         finally:
             container.close()
         if n != len(pts):
@@ -574,6 +580,7 @@ def _encode_all(
     crf: int,
     preset: str,
     keyint: int,
+    threads: int,
 ) -> int:
     """Encode and mux; returns how many frames were consumed (stops one past len(pts))."""
     stream: av.VideoStream | None = None
@@ -597,12 +604,13 @@ def _encode_all(
             stream.time_base = time_base
             stream.codec_context.time_base = time_base
             stream.codec_context.framerate = rate
-            stream.thread_count = 1  # several x264 threads make the bitstream depend on timing
+            # Pinned, never "auto": the bitstream depends on the thread count (not on timing).
+            stream.thread_count = threads
             stream.options = {
                 "crf": str(crf),
                 "preset": preset,
                 "g": str(keyint),
-                "threads": "1",
+                "threads": str(threads),
                 "flags": "+bitexact",
             }
         elif a.shape != shape:
