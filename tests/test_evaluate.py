@@ -372,3 +372,22 @@ def test_schemas_and_params() -> None:
     assert JSON_SCHEMAS["errors"]()["x-softpipe-schema-version"] == 1
     with pytest.raises(ValueError, match="rpe_delta_frames"):
         EvaluateParams(rpe_delta_frames=0)
+
+
+def test_cli_evaluate(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from softpipe.cli import app
+
+    processed, interim = build(tmp_path)
+    params = tmp_path / "params.yaml"
+    params.write_text("evaluate:\n  rpe_delta_frames: 2\n")
+    out = tmp_path / "report"
+    res = CliRunner().invoke(
+        app,
+        ["evaluate", str(processed), "--interim", str(interim), "--out", str(out), "--params", str(params)],
+    )
+    assert res.exit_code == 0, res.output
+    assert "evaluate: camera tip: 32/35 frames" in res.stdout
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["params"]["rpe_delta_frames"] == 2 and doc["cameras"]["tip"]["slam"]["rpe_delta_frames"] == 2

@@ -137,7 +137,24 @@ def evaluate(
 
     Example: softpipe evaluate datasets/processed/demo --interim datasets/interim/demo --out reports/demo
     """
-    _not_built("evaluate")
+    from softpipe.params import load_params
+    from softpipe.stages.evaluate import EvaluateParams, run_evaluate
+
+    res = run_evaluate(processed_dir, interim, load_params(EvaluateParams, params, "evaluate"), out)
+    if res.status != "ok":
+        typer.echo(f"evaluate: {processed_dir}: status {res.status}: {res.reason} -> {out / 'metrics.json'}")
+        return
+    for cam, doc in res.cameras.items():
+        if doc["status"] != "ok":
+            typer.echo(f"evaluate: camera {cam}: {doc['reason']}")
+            continue
+        typer.echo(
+            f"evaluate: camera {cam}: {doc['frames_evaluated']}/{doc['frames_total']} frames, "
+            f"e_t {doc['slam']['e_t_percent']:.3g} % (SLAM) -> {doc['projected']['e_t_percent']:.3g} % "
+            f"(projected), e_theta_z {doc['slam']['e_theta_z_rad']:.3g} -> "
+            f"{doc['projected']['e_theta_z_rad']:.3g} rad"
+        )
+    typer.echo(f"evaluate: wrote {', '.join(p.name for p in res.files)} to {out} ({res.seconds:.1f} s)")
 
 
 @app.command(rich_help_panel=STAGES)
