@@ -332,3 +332,30 @@ def test_exported_ingest_schema_is_current() -> None:
     path = REPO / "schemas" / "ingest.schema.json"
     assert path.is_file(), "run 'softpipe schemas export'"
     assert json.loads(path.read_text()) == JSON_SCHEMAS["ingest"]()
+
+
+def test_cli_ingest(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    root = make_trial(tmp_path / "t", offset=OFFSET_S)
+    (tmp_path / "params.yaml").write_text("ingest:\n  max_gap_s: 0.5\nestimate: {}\n")
+
+    def cli(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "softpipe.cli", "ingest", *args],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+
+    res = cli(str(root), "--out", str(tmp_path / "out"), "--params", str(tmp_path / "params.yaml"))
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.startswith("ingested ") and res.stdout.count("\n") == 1
+    # with max_gap_s 0.5 the 0.32 s occlusion is bridged: every frame has ground truth
+    assert "tip 180/180 frames with ground truth" in res.stdout
+    assert json.loads((tmp_path / "out" / "ingest.json").read_text())["params"]["max_gap_s"] == 0.5
+    (tmp_path / "bad.yaml").write_text("ingest:\n  max_gap: 0.5\n")
+    res = cli(str(root), "--out", str(tmp_path / "out2"), "--params", str(tmp_path / "bad.yaml"))
+    assert res.returncode == 1 and res.stderr.startswith("softpipe: error: ") and "max_gap" in res.stderr
+    assert not (tmp_path / "out2").exists()

@@ -73,7 +73,11 @@ def ingest(
 
     Example: softpipe ingest datasets/raw/demo --out datasets/interim/demo
     """
-    _not_built("ingest")
+    from softpipe.params import load_params
+    from softpipe.stages.ingest import IngestParams, run_ingest
+
+    res = run_ingest(trial_dir, load_params(IngestParams, params, "ingest"), out)
+    typer.echo(res.summary())
 
 
 @app.command(rich_help_panel=STAGES)
