@@ -140,16 +140,21 @@ class _Bag:
 
     def messages(self, connections: list[Any]) -> Iterator[tuple[Any, int, Any]]:
         """(connection, record time ns, raw) for the connections, checking the metadata's counts."""
-        counts = {c.id: 0 for c in connections}
+        # Connection ids are per file: key on the owning reader too, for multi-file ROS1 recordings.
+        counts = {(id(c.owner), c.id): 0 for c in connections}
         try:
             for con, t_rec, raw in self.reader.messages(connections=connections):
-                counts[con.id] += 1
+                counts[(id(con.owner), con.id)] += 1
                 yield con, t_rec, raw
         except Exception as err:
             if isinstance(err, RosbagError):
                 raise
             raise RosbagError(f"{self.label}: reading messages failed: {_short(err)}") from err
-        short = [(c.topic, counts[c.id], c.msgcount) for c in connections if counts[c.id] != c.msgcount]
+        short = [
+            (c.topic, counts[(id(c.owner), c.id)], c.msgcount)
+            for c in connections
+            if counts[(id(c.owner), c.id)] != c.msgcount
+        ]
         if short:
             topic, got, promised = short[0]
             total_got = sum(counts.values())
