@@ -200,7 +200,7 @@ def test_golden_numbers(tmp_path: Path) -> None:
     assert slam["ape_translation_rmse_m"] == pytest.approx(0.005, rel=1e-9)
     # A turn by alpha about the camera's own z axis: e_R = 2 sqrt(2) sin(alpha / 2), the z axis is untouched.
     assert slam["e_R"] == pytest.approx(2 * np.sqrt(2) * np.sin(ALPHA / 2), rel=1e-9)
-    assert slam["e_theta_z_rad"] == pytest.approx(0.0, abs=1e-7)
+    assert slam["e_theta_z_rad"] == pytest.approx(0.0, abs=1e-14)
     assert slam["ape_rotation_rmse_rad"] == pytest.approx(ALPHA, rel=1e-9)
     # A tilt by beta about x moves the z axis by beta.
     assert proj["e_theta_z_rad"] == pytest.approx(BETA, rel=1e-9)
@@ -238,7 +238,7 @@ def test_per_frame_tables(tmp_path: Path) -> None:
     assert slam["frame"].tolist() == evaluated_frames().tolist()
     np.testing.assert_allclose(slam["e_t_m"], 0.005, rtol=1e-9)
     np.testing.assert_allclose(slam["rotation_angle_rad"], ALPHA, rtol=1e-9)
-    np.testing.assert_allclose(errors[errors["kind"] == "projected"]["e_theta_z_rad"], BETA, rtol=1e-7)
+    np.testing.assert_allclose(errors[errors["kind"] == "projected"]["e_theta_z_rad"], BETA, rtol=1e-9)
     assert set(errors["kind"]) == {"slam", "projected", "oracle_sim3"}
     series, _ = tables.read_table(out / "series.parquet", tables.SERIES)
     assert len(series) == 3 * (N - T0)

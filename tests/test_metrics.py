@@ -71,9 +71,9 @@ def test_identical_trajectories_give_zero() -> None:
     ref, _ = random_pair(0)
     res = m.compare_poses(ref, ref.copy())
     assert res.e_t_percent == 0.0 and res.e_R == 0.0
-    assert res.e_theta_z_rad == pytest.approx(0.0, abs=1e-7)  # arccos near 1 amplifies rounding
+    assert res.e_theta_z_rad == pytest.approx(0.0, abs=1e-14)
     for err in (res.ape_translation, res.ape_rotation, res.rpe_translation, res.rpe_rotation):
-        assert err.stats.rmse == pytest.approx(0.0, abs=1e-7)
+        assert err.stats.rmse == pytest.approx(0.0, abs=1e-12)
 
 
 def test_constant_translation_offset() -> None:
@@ -100,7 +100,7 @@ def test_rotation_about_the_tip_z_axis(alpha: float) -> None:
     est[:, :3, :3] = ref[:, :3, :3] @ Rotation.from_euler("z", alpha).as_matrix()
     # ||R (Rz - I)||_F^2 = ||Rz - I||_F^2 = 2 (1 - cos a)^2 + 2 sin^2 a = 4 (1 - cos a) = 8 sin^2(a / 2)
     assert m.e_R(est[:, :3, :3], ref[:, :3, :3]) == pytest.approx(2 * np.sqrt(2) * abs(np.sin(alpha / 2)))
-    assert m.e_theta_z_rad(est[:, :3, :3], ref[:, :3, :3]) == pytest.approx(0.0, abs=1e-7)
+    assert m.e_theta_z_rad(est[:, :3, :3], ref[:, :3, :3]) == pytest.approx(0.0, abs=1e-14)
     assert m.ape(ref, est, "rotation_angle_rad").stats.rmse == pytest.approx(abs(alpha), rel=1e-9)
     assert m.ape(ref, est, "rotation_angle_deg").stats.max == pytest.approx(np.degrees(abs(alpha)), rel=1e-9)
     assert m.ape(ref, est, "translation_part").stats.max == 0.0
@@ -292,7 +292,7 @@ def test_compare_trajectories_matches_evo(align: str) -> None:
     assert res["path_length_m"] == pytest.approx(length, rel=RTOL)
     assert res["e_t_percent"] == pytest.approx(e_t, rel=RTOL)
     assert res["e_R"] == pytest.approx(e_r, rel=RTOL)
-    assert res["e_theta_z_rad"] == pytest.approx(e_z, rel=1e-7)
+    assert res["e_theta_z_rad"] == pytest.approx(e_z, rel=1e-9)
     if align == "sim3":
         sim3 = ape_t.np_arrays["alignment_transformation_sim3"]
         assert res["sim3_scale"] == pytest.approx(np.cbrt(np.linalg.det(sim3[:3, :3])), rel=1e-9)

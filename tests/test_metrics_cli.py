@@ -52,7 +52,7 @@ def test_json_known_offset(tmp_path: Path) -> None:
     assert out["ape_translation_rmse_m"] == pytest.approx(0.5, rel=1e-9)  # |(0.3, 0, 0.4)|
     assert out["e_t_percent"] == pytest.approx(100 * 0.5 / length, rel=1e-9)
     assert out["e_R"] == pytest.approx(0.0, abs=1e-12)
-    assert out["e_theta_z_rad"] == pytest.approx(0.0, abs=1e-6)
+    assert out["e_theta_z_rad"] == pytest.approx(0.0, abs=1e-12)
     assert out["ape_rotation_rmse_rad"] == pytest.approx(0.0, abs=1e-12)
     assert out["rpe_translation_rmse_m"] == pytest.approx(0.0, abs=1e-9)
     assert out["rpe_rotation_rmse_rad"] == pytest.approx(0.0, abs=1e-12)

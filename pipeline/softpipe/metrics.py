@@ -154,8 +154,17 @@ def e_theta_z_rad(R_est: ArrayLike, R_gt: ArrayLike) -> float:
     est = _rotations("R_est", R_est)
     gt = _rotations("R_gt", R_gt)
     _same_length("R_gt", gt, "R_est", est)
-    cos = np.clip(np.einsum("ni,ni->n", est[:, :, 2], gt[:, :, 2]), -1.0, 1.0)
-    return float(np.sqrt(np.mean(np.arccos(cos) ** 2)))
+    return float(np.sqrt(np.mean(_z_axis_angles(est, gt) ** 2)))
+
+
+def _z_axis_angles(R_est: FloatArray, R_gt: FloatArray) -> FloatArray:
+    """Angles (N,) between the third columns of R_est and R_gt (N, 3, 3), radians.
+
+    Equal to ``arccos(clip(z_est . z_gt, -1, 1))`` for unit axes; atan2(|cross|, dot) is used because
+    arccos near 1 loses half the digits (identical axes would give ~1e-8 instead of 0).
+    """
+    z_est, z_gt = R_est[:, :, 2], R_gt[:, :, 2]
+    return np.arctan2(np.linalg.norm(np.cross(z_est, z_gt), axis=1), np.einsum("ni,ni->n", z_est, z_gt))
 
 
 # ----------------------------------------------------------------------------- alignment
@@ -514,7 +523,6 @@ def compare_poses(T_ref: ArrayLike, T_est: ArrayLike, align: str = "none", delta
     alignment = align_poses(ref, est, align)
     est_a = alignment.apply(est)
     length = path_length(ref[:, :3, 3])
-    cos = np.clip(np.einsum("ni,ni->n", est_a[:, :3, 2], ref[:, :3, 2]), -1.0, 1.0)
     # APE/RPE are computed on the already aligned estimate, so they run with align="none" and
     # the alignment is recorded once; the result equals evo's align-then-measure.
     ape_t = ape(ref, est_a, "translation_part")
@@ -531,7 +539,7 @@ def compare_poses(T_ref: ArrayLike, T_est: ArrayLike, align: str = "none", delta
         ape_rotation=_with_alignment(ape_r, alignment),
         rpe_translation=_with_alignment(rpe_t, alignment),
         rpe_rotation=_with_alignment(rpe_r, alignment),
-        theta_z_errors_rad=np.arccos(cos),
+        theta_z_errors_rad=_z_axis_angles(est_a[:, :3, :3], ref[:, :3, :3]),
     )
 
 
