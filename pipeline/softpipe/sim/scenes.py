@@ -238,8 +238,8 @@ def room_scene(seed: int, size_m: tuple[float, float, float] = (8.0, 6.0, 3.0)) 
     """A furnished room centred on the origin of E, floor at z = 0, of ``size_m`` (x, y, z).
 
     Walls, floor and ceiling carry tiled surfaces with photographs (posters, rugs); boxes of
-    table / shelf / cabinet size stand along the walls and in the far half of the room
-    (x > 0.5 m), keeping the space around x in [-3, 0], y in [-1.2, 1.2] free for the robot.
+    table / shelf / cabinet size stand along the walls and in the far part of the room
+    (x > 1.6 m), keeping the space x < 1.6 m, |y| < 1.6 m free for the robot and its reach.
     """
     lx, ly, lz = size_m
     if min(size_m) < 2.0:
@@ -271,7 +271,7 @@ def room_scene(seed: int, size_m: tuple[float, float, float] = (8.0, 6.0, 3.0)) 
             break
         x = rng.uniform(x0 + 0.5, -x0 - 0.5)
         y = rng.uniform(y0 + 0.5, -y0 - 0.5)
-        if x < 0.5 and abs(y) < 1.6:
+        if x < 1.6 and abs(y) < 1.6:
             continue  # keep the robot's space free
         if any(np.hypot(x - a, y - b) < 1.1 for a, b in spots):
             continue
