@@ -197,7 +197,22 @@ def simulate(
 
     Example: softpipe simulate --study demo --out datasets/raw
     """
-    _not_built("simulate")
+    from tqdm import tqdm
+
+    from softpipe.sim.presets import study_plans
+    from softpipe.stages.simulate import run_simulate
+
+    plans = study_plans(study, seed)  # an unknown study fails here, before anything is shown or written
+    with tqdm(total=len(plans), desc=f"simulate {study}", unit="trial", file=sys.stderr) as bar:
+
+        def progress(done: int, total: int, trial: str) -> None:
+            bar.total = total
+            bar.set_postfix_str(trial)
+            bar.update(done - bar.n)
+
+        result = run_simulate(study, out, seed=seed, jobs=jobs, plans=plans, progress=progress)
+    for path in result.trial_dirs:
+        typer.echo(str(path))
 
 
 @app.command(rich_help_panel=STAGES)
