@@ -132,6 +132,17 @@ def test_rendered_corners_agree_with_project_points(scene: dict) -> None:
         assert err.mean() < 0.3 and err.max() < 0.8
 
 
+def test_detection_on_large_frames_maps_back_to_full_resolution(scene: dict) -> None:
+    # A 2x upscaled frame (1280x960 > DETECT_MAX_SIDE) is searched at reduced size and refined at
+    # full size; its corners must land at 2 (c + 0.5) - 0.5 of the true (projected) corners.
+    for (R, t), small in list(zip(scene["poses"], scene["frames"], strict=True))[:3]:
+        det = detect_board(cv2.resize(small, (2 * W, 2 * H), interpolation=cv2.INTER_CUBIC), PATTERN)
+        assert det is not None
+        expected = 2 * (projected_corners(R, t) + 0.5) - 0.5
+        err = np.linalg.norm(_match_order(det, expected) - expected, axis=1)
+        assert err.max() < 0.5 and err.mean() < 0.15
+
+
 def test_recovers_k_and_distortion_from_the_video(result: CalibrationResult) -> None:
     intr = result.intrinsics
     assert intr.size == (W, H) and intr.model == "radtan"
@@ -190,12 +201,37 @@ def test_cli_writes_intrinsics(board_video: Path, result: CalibrationResult, tmp
 # ----------------------------------------------------------------------------- refusals and bad input
 
 
+def test_cli_refusal_is_one_line_and_exit_1(board_video: Path, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    out = tmp_path / "intrinsics.yaml"
+    args = [
+        "calibrate",
+        str(board_video),
+        "--out",
+        str(out),
+        "--max-rms",
+        "0.01",
+        "--stride",
+        "3",
+        "--min-views",
+        "8",
+    ]
+    res = subprocess.run(
+        [sys.executable, "-m", "softpipe.cli", *args], capture_output=True, text=True, check=False
+    )
+    assert res.returncode == 1
+    assert res.stderr.startswith("softpipe: error: ") and "above the limit 0.01 px (--max-rms)" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not out.exists()
+
+
 def test_refuses_when_rmse_above_threshold(board_video: Path) -> None:
     with pytest.raises(
         CalibrationError,
         match=r"board.mp4: reprojection RMSE 0\.\d+ px over \d+ views is above the limit 0.01",
     ):
-        calibrate_video(board_video, PATTERN, SQUARE, max_rms_px=0.01)
+        calibrate_video(board_video, PATTERN, SQUARE, max_rms_px=0.01, stride=3, min_views=8)
 
 
 def test_refuses_too_few_views(scene: dict, tmp_path: Path) -> None:

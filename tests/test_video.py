@@ -200,6 +200,8 @@ def test_iter_frames_bad_arguments(written: tuple[Path, np.ndarray], kwargs: dic
 def test_missing_and_non_video_files(tmp_path: Path) -> None:
     with pytest.raises(VideoError, match="video file not found"):
         index_video(tmp_path / "nope.mp4")
+    with pytest.raises(VideoError, match="video file not found"):
+        iter_frames(tmp_path / "nope.mp4")
     text = tmp_path / "notes.mp4"
     text.write_text("not a video\n")
     with pytest.raises(VideoError, match="cannot be opened as a video"):
@@ -267,6 +269,13 @@ def test_write_timestamps_file_bad_input(tmp_path: Path) -> None:
         (ramp_frames(2), times(2), {"time_base": Fraction(1, 1000)}, "time_base: expected 1/90000"),
         (ramp_frames(2), times(2), {"crf": 60}, "crf: expected 0..51"),
         (ramp_frames(2), times(2), {"threads": 0}, "threads: expected an integer >= 1"),
+        (
+            ramp_frames(2),
+            times(2),
+            {"preset": "quick"},
+            "preset: expected one of ultrafast, .* found 'quick'",
+        ),
+        (ramp_frames(2), times(2), {"gop": 0}, "gop: expected a keyframe interval >= 1, found 0"),
         (ramp_frames(2), np.array([0.0, 1.0]), {}, "t_ns: expected a non-empty 1-D integer array"),
     ],
 )

@@ -119,7 +119,14 @@ def detect_board(gray: NDArray[np.uint8], pattern: tuple[int, int]) -> NDArray[n
         # Corners found at reduced size are only as good as that size; refine at full resolution.
         pts = (pts + 0.5) / s - 0.5
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
-        win = max(3, round(2 / s))
+        # The search window grows with the squares' size in the image (a wider window averages
+        # more edge pixels) but stays well inside one square so no neighbouring corner enters it.
+        grid = pts.reshape(pattern[1], pattern[0], 2)
+        spacing = min(
+            float(np.linalg.norm(np.diff(grid, axis=1), axis=2).min()),
+            float(np.linalg.norm(np.diff(grid, axis=0), axis=2).min()),
+        )
+        win = int(np.clip(0.3 * spacing, 3, 11))
         pts = np.asarray(
             cv2.cornerSubPix(gray, np.ascontiguousarray(pts), (win, win), (-1, -1), crit), np.float32
         )

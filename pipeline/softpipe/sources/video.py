@@ -71,6 +71,18 @@ _RAW_FORMATS = frozenset({"h264", "hevc", "mjpeg", "m4v", "mpegvideo"})
 _THREAD_TYPES = frozenset({"AUTO", "FRAME", "SLICE", "NONE"})
 _CONTAINER_BY_SUFFIX = {".mp4": "mp4", ".m4v": "mp4", ".mov": "mov", ".mkv": "matroska"}
 _WRITE_TIME_BASES = (Fraction(1, 90_000), Fraction(1, 1_000_000))
+_X264_PRESETS = (
+    "ultrafast",
+    "superfast",
+    "veryfast",
+    "faster",
+    "fast",
+    "medium",
+    "slow",
+    "slower",
+    "veryslow",
+    "placebo",
+)
 _NS = 1_000_000_000
 
 
@@ -540,6 +552,8 @@ def write_video(
         raise ArgumentError(f"fps_nominal: expected a positive rate, found {fps_nominal}")
     if not isinstance(threads, int) or threads < 1:
         raise ArgumentError(f"threads: expected an integer >= 1, found {threads!r}")
+    if preset not in _X264_PRESETS:
+        raise ArgumentError(f"preset: expected one of {', '.join(_X264_PRESETS)}, found {preset!r}")
     if not 0 <= crf <= 51:
         raise ArgumentError(f"crf: expected 0..51, found {crf}")
     t = np.asarray(t_ns)
