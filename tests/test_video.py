@@ -208,6 +208,18 @@ def test_missing_and_non_video_files(tmp_path: Path) -> None:
         index_video(text)
 
 
+def test_file_without_video_stream(tmp_path: Path) -> None:
+    path = tmp_path / "audio.mkv"
+    with av.open(str(path), "w") as c:
+        stream = c.add_stream("pcm_s16le", rate=8000)
+        frame = av.AudioFrame.from_ndarray(np.zeros((1, 800), np.int16), format="s16", layout="mono")
+        frame.sample_rate, frame.pts = 8000, 0
+        for packet in [*stream.encode(frame), *stream.encode()]:
+            c.mux(packet)
+    with pytest.raises(VideoError, match=r"audio.mkv: holds no video stream \(found 1 other streams\)"):
+        index_video(path)
+
+
 # ----------------------------------------------------------------------------- timestamps file
 
 

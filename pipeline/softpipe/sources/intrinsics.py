@@ -48,8 +48,6 @@ _MODEL_ALIASES = {
     "radtan": "radtan",
     "plumb_bob": "radtan",
     "rational_polynomial": "radtan",
-    "pinhole": "radtan",
-    "opencv": "radtan",
     "equidistant": "equidistant",
     "fisheye": "equidistant",
     "kannala_brandt": "equidistant",
