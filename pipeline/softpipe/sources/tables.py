@@ -102,7 +102,9 @@ def _pose_columns(prefix: str, frames: str) -> tuple[Column, ...]:
     for n in names:
         unit = "m" if n.startswith("t") else ""
         kind = "translation" if n.startswith("t") else "unit quaternion component (qw >= 0)"
-        out.append(Column(prefix + n, "float64", f"{kind} of the pose {frames}; NaN when invalid", unit))
+        # Nullable: a frame without a pose is stored as null and read back as NaN.
+        desc = f"{kind} of the pose {frames}; null (NaN when read) where there is no pose"
+        out.append(Column(prefix + n, "float64", desc, unit, nullable=True))
     return tuple(out)
 
 
@@ -141,10 +143,7 @@ MOCAP = register(
             Column("sample", "int64", "0-based sample index in the source file"),
             Column("t_ns", "int64", "sample time on the motion-capture clock", "ns"),
             # Untracked samples keep their row; Arrow stores their NaN pose as null (NaN in pandas).
-            *(
-                Column(c.name, c.dtype, c.description + " (null)", c.unit, nullable=True)
-                for c in _pose_columns("", "of the body B in the mocap world W")
-            ),
+            *_pose_columns("", "of the body B in the mocap world W"),
             Column("valid", "bool", "false for occluded / missing samples (pose columns NaN / null)"),
         ),
     )
@@ -161,10 +160,7 @@ GROUNDTRUTH = register(
             Column("frame", "int64", "0-based video frame index"),
             Column("t_ns", "int64", "frame time on the reference clock", "ns"),
             # Frames without ground truth keep their row; their NaN pose is stored as null.
-            *(
-                Column(c.name, c.dtype, c.description + " (null)", c.unit, nullable=True)
-                for c in _pose_columns("", "of the camera C in the robot base S0")
-            ),
+            *_pose_columns("", "of the camera C in the robot base S0"),
             Column("valid", "bool", "false outside the mocap span or inside a long gap (pose NaN / null)"),
         ),
     )
