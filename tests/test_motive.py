@@ -276,6 +276,24 @@ def test_untyped_extra_column_ignored_with_warning(tmp_path: Path) -> None:
     data = read_motive_csv(out)
     assert len(data.bodies["b"]) == 5
     assert any("TimeCode" in w and "ignored" in w for w in data.warnings)
+    # Error positions count the skipped column: the bad cell is reported where it is in the file.
+    rows[9][7] = "abc"
+    with out.open("w", newline="") as fh:
+        csv.writer(fh, lineterminator="\r\n").writerows(rows)
+    with pytest.raises(MotiveCSVError, match=r"line 10, column 8: found 'abc'"):
+        read_motive_csv(out)
+
+
+def test_frame_column_counting_capture_frames(tmp_path: Path) -> None:
+    # A 240 -> 60 Hz export that kept capture frame numbers 0, 4, 8, ...: times follow the capture rate.
+    t = np.rint(np.arange(0, 40, 4) * 1e9 / 240).astype(np.int64)
+    body = BodyTrack("b", t, np.tile([0.1, 0.2, 0.3, 1, 0, 0, 0], (10, 1)))
+    path = write_motive_csv(tmp_path / "c.csv", {"b": body}, rate_hz=240.0)
+    edit(path, "Export Frame Rate,240.000000", "Export Frame Rate,60.000000")
+    data = read_motive_csv(path)
+    assert data.rate_hz == 60.0 and data.capture_rate_hz == 240.0
+    np.testing.assert_array_equal(data.bodies["b"].t_ns, t)
+    assert any("counts capture frames" in w for w in data.warnings)
 
 
 @pytest.mark.parametrize("unit", ["mm", "cm", "m"])
@@ -444,8 +462,16 @@ def test_frames_not_increasing(good_csv: Path) -> None:
 
 
 def test_time_disagrees_with_rate(good_csv: Path) -> None:
-    edit(good_csv, "Export Frame Rate,120.000000", "Export Frame Rate,100.000000")
-    with pytest.raises(MotiveCSVError, match=r"Time .* disagrees with Frame .* export rate 100 Hz"):
+    edit(
+        good_csv,
+        "Capture Frame Rate,120.000000,Export Frame Rate,120.000000",
+        "Capture Frame Rate,100.000000,Export Frame Rate,100.000000",
+    )
+    with pytest.raises(
+        MotiveCSVError,
+        match=r"line 9: Time 0\.008333 s disagrees with Frame 1 at the export rate "
+        r"100 Hz",
+    ):
         read_motive_csv(good_csv)
 
 

@@ -207,11 +207,13 @@ def make_body(name: str, n: int = 40, seed: int = 0, t0: int = 1_700_000_000 * 1
     return BodyTrack(name, t, pose, valid)
 
 
-@pytest.mark.parametrize("version", ["ros2", "ros1"])
-def test_write_read_roundtrip(tmp_path: Path, version: str) -> None:
+@pytest.mark.parametrize(("version", "storage"), [("ros2", "sqlite3"), ("ros2", "mcap"), ("ros1", "sqlite3")])
+def test_write_read_roundtrip(tmp_path: Path, version: str, storage: str) -> None:
     bodies = {"tip": make_body("tip", seed=1), "base": make_body("base", seed=2)}
     path = tmp_path / ("run.bag" if version == "ros1" else "run")
-    write_rosbag_poses(path, bodies, version=version)  # type: ignore[arg-type]
+    write_rosbag_poses(path, bodies, version=version, storage=storage)  # type: ignore[arg-type]
+    if version == "ros2":
+        assert len(list(path.glob("*.mcap" if storage == "mcap" else "*.db3"))) == 1
     assert list_topics(path) == {
         "/vrpn_client_node/tip/pose": ("geometry_msgs/msg/PoseStamped", 37),
         "/vrpn_client_node/base/pose": ("geometry_msgs/msg/PoseStamped", 37),
@@ -313,6 +315,8 @@ def test_writer_rejects_bad_arguments(tmp_path: Path) -> None:
     body = make_body("a")
     with pytest.raises(ArgumentError, match=r"version: expected 'ros1' or 'ros2', found 'ros3'"):
         write_rosbag_poses(tmp_path / "x", {"a": body}, version="ros3")  # type: ignore[arg-type]
+    with pytest.raises(ArgumentError, match=r"storage: expected 'sqlite3' or 'mcap', found 'bag'"):
+        write_rosbag_poses(tmp_path / "x", {"a": body}, storage="bag")  # type: ignore[arg-type]
     (tmp_path / "exists").mkdir()
     with pytest.raises(ArgumentError, match=r"exists; expected a new bag path"):
         write_rosbag_poses(tmp_path / "exists", {"a": body})

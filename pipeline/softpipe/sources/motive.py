@@ -352,9 +352,8 @@ def _read_block(
         m = re.search(r"column #(\d+).*invalid value '([^']*)'", failure)
         if m is None:
             raise _err(path, "data block", f"numeric block cannot be parsed: {failure}")
-        col = include_col = int(m.group(1))
-        # pyarrow numbers the *included* columns; map back to the file column.
-        file_col = [frame_col, time_col, *include][include_col] if include_col < len(keep) else col
+        # pyarrow numbers columns as they are in the file (excluded columns count too).
+        file_col = int(m.group(1))
         line = _locate_line(path, encoding, first_data_line, None, file_col, m.group(2))
         where = f"line {line}, column {file_col + 1}" if line else f"column {file_col + 1}"
         want = "an integer frame number" if file_col == frame_col else "a number or an empty cell"
@@ -553,22 +552,41 @@ def read_motive_csv(path: Path | str) -> MocapData:
             )
         export_rate = float(1.0 / np.median(dt))
         warnings.append(f"no frame rate in the header; derived {export_rate:.6g} Hz from the Time column")
-    t_ns = np.rint(frames * (1e9 / export_rate)).astype(np.int64)
+    frame_rate = export_rate  # the rate the Frame column counts at
     if np.all(np.isfinite(times)):
-        # Motive 3 rounds Time to the millisecond; anything further off means the rate is wrong.
-        nominal = frames / export_rate
-        dev = np.abs(times - nominal - np.median(times - nominal))
-        if dev.max(initial=0.0) > max(0.6e-3, 0.25 / export_rate):
-            k = int(np.argmax(dev))
-            raise _err(
-                path,
-                f"line {a + 2 + k}",
-                f"Time {times[k]:.6f} s disagrees with Frame {frames[k]} at the "
-                f"export rate {export_rate:g} Hz ({frames[k] / export_rate:.6f} s) by {dev[k] * 1e3:.2f} ms; "
-                f"expected at most {max(0.6e-3, 0.25 / export_rate) * 1e3:.2f} ms (millisecond rounding)",
-            )
+        # Motive 3 rounds Time to the millisecond, so two rows may disagree with the rate by up to
+        # 1 ms; anything further off means the rate is wrong. Measured from the first row so that a
+        # sub-range export (Time not starting at 0) is accepted.
+        tolerance = 1.0e-3 + 1e-6
+
+        def deviation(rate: float) -> NDArray[np.float64]:
+            return np.asarray(np.abs((times - times[0]) - (frames - frames[0]) / rate))
+
+        dev = deviation(export_rate)
+        if dev.max(initial=0.0) > tolerance:
+            if (
+                capture_rate is not None
+                and capture_rate != export_rate
+                and deviation(capture_rate).max(initial=0.0) <= tolerance
+            ):
+                # A down-sampled export that kept the capture frame numbers (0, 4, 8, ... for 240 -> 60 Hz).
+                frame_rate = capture_rate
+                warnings.append(
+                    f"the Frame column counts capture frames ({capture_rate:g} Hz) in a {export_rate:g} Hz "
+                    "export; sample times are frame / capture rate"
+                )
+            else:
+                k = int(np.flatnonzero(dev > tolerance)[0])
+                raise _err(
+                    path,
+                    f"line {a + 2 + k}",
+                    f"Time {times[k]:.6f} s disagrees with Frame {frames[k]} at the export rate "
+                    f"{export_rate:g} Hz by {dev[k] * 1e3:.2f} ms (relative to the first row); expected at "
+                    "most 1 ms (millisecond rounding)",
+                )
     else:
         warnings.append("the Time column has empty cells; sample times come from the Frame column only")
+    t_ns = np.rint(frames * (1e9 / frame_rate)).astype(np.int64)
 
     rigid_names = {x.name for x in rigid}
     rb_marker_pos: dict[str, list[NDArray[np.float64]]] = {}
@@ -613,19 +631,23 @@ def read_motive_csv(path: Path | str) -> MocapData:
 
     bodies: dict[str, BodyTrack] = {}
     for x, pos, rot, err in raw_rigid:
-        present = np.asarray(np.isfinite(pos).all(axis=1) & np.isfinite(rot).all(axis=1), dtype=np.bool_)
-        partial = ~present & (np.isfinite(pos).any(axis=1) | np.isfinite(rot).any(axis=1))
-        if np.any(partial):
-            warnings.append(
-                f"rigid body '{x.name}': {int(partial.sum())} row(s) with some pose cells empty "
-                "treated as untracked"
-            )
         pose = np.empty((n, 7))
-        pose[:, :3] = pos * scale
+        np.multiply(pos, scale, out=pose[:, :3])
         if rotation_type == "Quaternion":
             pose[:, 3] = rot[:, 3]
             pose[:, 4:] = rot[:, :3]
+            finite = np.isfinite(pose)
         else:
+            finite = np.concatenate([np.isfinite(pos), np.isfinite(rot)], axis=1)
+        present = np.asarray(finite.all(axis=1), dtype=np.bool_)
+        if not present.all():
+            partial = ~present & finite.any(axis=1)
+            if np.any(partial):
+                warnings.append(
+                    f"rigid body '{x.name}': {int(partial.sum())} row(s) with some pose cells empty "
+                    "treated as untracked"
+                )
+        if rotation_type != "Quaternion":
             axis_index = {"X": 0, "Y": 1, "Z": 2}
             angles = rot[present][:, [axis_index[c] for c in rotation_type]]
             pose[:, 3:] = np.nan
@@ -633,7 +655,8 @@ def read_motive_csv(path: Path | str) -> MocapData:
                 pose[present, 3:] = Rotation.from_euler(rotation_type, angles, degrees=True).as_quat()[
                     :, [3, 0, 1, 2]
                 ]
-        pose[~present] = np.nan
+        if not present.all():
+            pose[~present] = np.nan
         norm = np.sqrt(np.einsum("ij,ij->i", pose[:, 3:], pose[:, 3:]))
         with np.errstate(invalid="ignore"):
             off = np.abs(norm - 1.0) > 1e-3  # False for NaN rows

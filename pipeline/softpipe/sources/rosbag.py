@@ -422,19 +422,23 @@ def write_rosbag_poses(
     version: Literal["ros2", "ros1"] = "ros2",
     topic_fmt: str = "/vrpn_client_node/{name}/pose",
     frame_id: str = "world",
+    storage: Literal["sqlite3", "mcap"] = "sqlite3",
 ) -> Path:
     """Write each body as a geometry_msgs/PoseStamped topic (as vrpn_client_ros publishes them).
 
     One message per valid sample (untracked samples are not published), header stamp and record
-    time both ``t_ns``, ``header.frame_id = frame_id``. ``version="ros2"`` writes a rosbag2 sqlite3
-    folder at ``path`` (types from rosbags' ROS 2 Humble store), ``"ros1"`` a ROS1 ``.bag`` file
-    (Noetic types). Topic names come from ``topic_fmt.format(name=...)``. Written atomically.
+    time both ``t_ns``, ``header.frame_id = frame_id``. ``version="ros2"`` writes a rosbag2 folder
+    at ``path`` with ``storage`` sqlite3 or mcap files (types from rosbags' ROS 2 Humble store),
+    ``"ros1"`` a ROS1 ``.bag`` file (Noetic types). Topic names come from
+    ``topic_fmt.format(name=...)``. Written atomically.
     """
     from rosbags.typesys import Stores, get_typestore
 
     path = Path(path)
     if version not in ("ros1", "ros2"):
         raise ArgumentError(f"version: expected 'ros1' or 'ros2', found {version!r}")
+    if storage not in ("sqlite3", "mcap"):
+        raise ArgumentError(f"storage: expected 'sqlite3' or 'mcap', found {storage!r}")
     if not bodies:
         raise ArgumentError("bodies: nothing to write; expected at least one body")
     if path.exists():
@@ -477,9 +481,11 @@ def write_rosbag_poses(
     suffix = ".bag" if version == "ros1" else ""
     with atomic_path(path, suffix=suffix) as tmp:
         if version == "ros2":
+            from rosbags.rosbag2 import StoragePlugin
             from rosbags.rosbag2 import Writer as Writer2
 
-            writer2 = Writer2(tmp, version=8)
+            plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+            writer2 = Writer2(tmp, version=8, storage_plugin=plugin)
             with writer2:
                 conns = {n: writer2.add_connection(topics[n], msgtype, typestore=store) for n in bodies}
                 for seq, (t, name, i) in enumerate(events):
