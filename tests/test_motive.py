@@ -264,6 +264,16 @@ def test_spreadsheet_resave_quoted_and_padded(tmp_path: Path) -> None:
     np.testing.assert_array_equal(a.bodies["b"].valid, b.bodies["b"].valid)
 
 
+@pytest.mark.parametrize("encoding", ["utf-8-sig", "cp1252"])
+def test_name_encodings(tmp_path: Path, encoding: str) -> None:
+    path = write_motive_csv(tmp_path / "a.csv", {"Körper": make_body("Körper", n=5, gaps=False)})
+    other = tmp_path / "b.csv"
+    other.write_bytes(path.read_bytes().decode("utf-8").encode(encoding))
+    data = read_motive_csv(other)
+    assert list(data.bodies) == ["Körper"]
+    np.testing.assert_array_equal(data.bodies["Körper"].pose, read_motive_csv(path).bodies["Körper"].pose)
+
+
 def test_untyped_extra_column_ignored_with_warning(tmp_path: Path) -> None:
     path = write_motive_csv(tmp_path / "a.csv", {"b": make_body("b", n=5, gaps=False)})
     rows = raw_rows(path)

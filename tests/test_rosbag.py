@@ -142,6 +142,18 @@ def test_ros2_cdr_fixtures(bag: CopyBag, name: str) -> None:
         read_rosbag_poses(path)
 
 
+def test_db3_file_opens_its_folder(bag: CopyBag, tmp_path: Path) -> None:
+    path = bag(f"{ROS2}/cdr_test_sqlite3")
+    assert list_topics(path / "cdr_test_0.db3") == list_topics(path)
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    shutil.copy(path / "cdr_test_0.db3", lone)
+    with pytest.raises(
+        RosbagError, match=r"cdr_test_0\.db3: a \.db3 file opens with its bag folder's metadata"
+    ):
+        list_topics(lone / "cdr_test_0.db3")
+
+
 def test_ros2_split_bag_without_type_definitions(bag: CopyBag) -> None:
     path = bag(f"{ROS2}/wbag_split5_sqlite3")
     assert len(list(path.glob("*.db3"))) == 5

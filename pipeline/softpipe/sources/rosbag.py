@@ -64,6 +64,13 @@ def _paths(path: BagPath) -> tuple[list[Path], Path]:
             raise RosbagError(
                 f"{p}: not found; expected a ROS1 .bag file, a ROS2 bag folder or an .mcap file"
             )
+        if p.suffix == ".db3":
+            # rosbags opens sqlite3 bags by their folder (metadata.yaml beside the .db3 files).
+            if not (p.parent / "metadata.yaml").is_file():
+                raise RosbagError(
+                    f"{p}: a .db3 file opens with its bag folder's metadata.yaml, found none in {p.parent}"
+                )
+            return [p.parent], p
         if p.is_dir() and not (p / "metadata.yaml").is_file():
             bags = sorted(p.glob("*.bag"))
             if bags:
