@@ -132,7 +132,7 @@ class _Timeline:
         tau = m.frame_times() + rng.normal(0.0, 5e-5, n)  # ~50 µs sensor timing jitter
         tau[0] = 0.0
         keep = np.ones(n, bool)
-        if plan.dropped_frames and n > 40:
+        if plan.dropped_frames and n > 20 + 2 * plan.dropped_frames:
             # Drops never hit the first or last 10 frames (the recording starts and ends clean).
             keep[rng.choice(np.arange(10, n - 10), plan.dropped_frames, replace=False)] = False
         self.frame_ids = np.flatnonzero(keep)  # motion frame index of each written frame
