@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize_scalar
+from scipy.stats import theilslopes
 
 from softpipe.errors import ArgumentError, SlamError
 from softpipe.geometry import check_transform, invert_transform, rotation_angle
@@ -127,9 +128,11 @@ def scale_from_baseline(
     """Scale (m per SLAM unit) from a calibration move of known length ``baseline_m``.
 
     The move runs from row ``first_frame`` to row ``last_frame`` of ``T_slam_C`` (N, 4, 4). Its
-    SLAM length is the distance between the camera positions at its two ends, each end taken as
-    the coordinate-wise median of its first / last ``window`` tracked frames so that one bad pose
-    at an end does not set the scale; ``scale = baseline_m / distance``.
+    SLAM length is the distance between the camera positions at its first and last tracked
+    frames, each read off a Theil–Sen line fitted (per coordinate, against the frame index) to the
+    first / last ``window`` tracked frames: one bad pose at an end does not set the scale, and,
+    unlike a window median, a line does not pull the end toward the middle of a moving window.
+    ``scale = baseline_m / distance``.
 
     Diagnostics: ``slam_displacement`` (SLAM units), ``path_length`` (sum of steps between tracked
     frames, SLAM units), ``straightness`` (displacement / path length; 1 for a straight move),
@@ -163,8 +166,8 @@ def scale_from_baseline(
     w = int(min(window, rows.size // 2))
     start_rows, end_rows = rows[:w], rows[-w:]
     p = T[:, :3, 3]
-    start = np.median(p[start_rows], axis=0)
-    end = np.median(p[end_rows], axis=0)
+    start = _robust_end(p, start_rows, rows[0])
+    end = _robust_end(p, end_rows, rows[-1])
     disp = float(np.linalg.norm(end - start))
     path = float(np.linalg.norm(np.diff(p[rows], axis=0), axis=1).sum())
     if not disp > 1e-12 * max(1.0, float(np.abs(p[rows]).max())):
@@ -187,6 +190,19 @@ def scale_from_baseline(
         "end_frames": [int(r) for r in end_rows],
     }
     return base / disp, diagnostics
+
+
+def _robust_end(p: FloatArray, rows: NDArray[np.intp], at: int) -> FloatArray:
+    """Position (3,) at row ``at`` from a Theil–Sen line through the positions ``p[rows]``."""
+    if rows.size < 2:
+        return p[at].copy()
+    out = np.empty(3)
+    for j in range(3):
+        # "joint": intercept = median(y - slope x), which one outlier cannot move (the default
+        # median(y) - slope median(x) can shift by one rank).
+        slope, intercept = theilslopes(p[rows, j], rows.astype(np.float64), method="joint")[:2]
+        out[j] = intercept + slope * at
+    return out
 
 
 def scale_from_kinematics(
