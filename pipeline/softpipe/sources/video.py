@@ -71,6 +71,7 @@ _RAW_FORMATS = frozenset({"h264", "hevc", "mjpeg", "m4v", "mpegvideo"})
 _THREAD_TYPES = frozenset({"AUTO", "FRAME", "SLICE", "NONE"})
 _CONTAINER_BY_SUFFIX = {".mp4": "mp4", ".m4v": "mp4", ".mov": "mov", ".mkv": "matroska"}
 _WRITE_TIME_BASES = (Fraction(1, 90_000), Fraction(1, 1_000_000))
+_DEMUX_ONLY_OPTIONS = {"skip_frame": "all", "threads": "1"}
 _X264_PRESETS = (
     "ultrafast",
     "superfast",
@@ -149,11 +150,15 @@ def _u8(a: Any) -> Uint8Array:
     return np.asarray(a, dtype=np.uint8)
 
 
-def _open(path: Path) -> av.container.InputContainer:
+def _open(path: Path, demux_only: bool = False) -> av.container.InputContainer:
     if not path.is_file():
         raise VideoError(f"{path}: video file not found")
     try:
-        return av.open(str(path), mode="r")
+        # Opening probes the streams by decoding their first frames (30-130 ms at 1080p, most
+        # of the cost of indexing). Indexing needs only the sizes, time base and packets, which
+        # the headers and the parser give, so the probe decoders skip every frame.
+        options = _DEMUX_ONLY_OPTIONS if demux_only else {}
+        return av.open(str(path), mode="r", options=options)
     except av.error.FFmpegError as err:
         raise VideoError(f"{path}: cannot be opened as a video: {err}") from err
 
@@ -308,7 +313,7 @@ def _demux_pts(
 def count_frames(path: Path | str) -> int:
     """Number of frames of a video (raw streams too), by demuxing packets; no timestamps needed."""
     path = Path(path)
-    container = _open(path)
+    container = _open(path, demux_only=True)
     try:
         return len(_demux_pts(path, container, _video_stream(path, container)))
     finally:
@@ -329,7 +334,7 @@ def index_video(path: Path | str, timestamps: Path | str | None = None) -> Video
             timestamps file whose count differs from the stream's, or non-increasing times.
     """
     path = Path(path)
-    container = _open(path)
+    container = _open(path, demux_only=True)
     try:
         stream = _video_stream(path, container)
         fmt = container.format.name
