@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -50,12 +51,14 @@ def main(argv: list[str] | None = None) -> int:
         write_motive_csv(path, make_bodies(args.rows), rate_hz=240.0, length_unit="mm")
         write_s = time.perf_counter() - t0
         size = path.stat().st_size
-        times = []
+        times, cpu = [], []
         for _ in range(args.repeat):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             data = read_motive_csv(path)
             times.append(time.perf_counter() - t0)
-        assert len(data.bodies) == 5 and len(data.bodies["body1"]) == args.rows
+            cpu.append(time.process_time() - c0)
+        if len(data.bodies) != 5 or len(data.bodies["body1"]) != args.rows:
+            raise RuntimeError(f"read back {len(data.bodies)} bodies / {len(data.bodies['body1'])} rows")
     best = min(times)
     print(
         json.dumps(
@@ -69,6 +72,11 @@ def main(argv: list[str] | None = None) -> int:
                 "read_median_s": round(statistics.median(times), 4),
                 "rows_per_s": round(args.rows / best),
                 "mb_per_s": round(size / best / 1e6, 1),
+                # CPU seconds over all threads: less sensitive than wall time to other load on the machine.
+                "read_cpu_s": round(min(cpu), 4),
+                "rows_per_cpu_s": round(args.rows / min(cpu)),
+                "cpu_count": os.cpu_count(),
+                "load_avg_1min": round(os.getloadavg()[0], 2),
             }
         )
     )

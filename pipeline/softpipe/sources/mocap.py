@@ -67,7 +67,8 @@ def _validity(name: str, valid: ArrayLike | None, values: NDArray[np.float64]) -
                 "expected finite values for valid samples"
             )
     # Invalid samples carry NaN, never zeros or stale values, so nothing downstream can use them by accident.
-    values[~ok] = np.nan
+    if not ok.all():
+        values[~ok] = np.nan
     return _readonly(ok)
 
 

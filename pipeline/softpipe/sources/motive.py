@@ -605,13 +605,22 @@ def read_motive_csv(path: Path | str) -> MocapData:
             rb_marker_pos.setdefault(owner, []).append(pos)
     raw_rigid: list[tuple[_Asset, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]] = []
     for x in rigid:
-        pos = np.column_stack([_col(table, x.columns[("Position", ax)]) for ax in "XYZ"])
-        rot_axes = "XYZW" if rotation_type == "Quaternion" else "XYZ"
-        rot = np.column_stack([_col(table, x.columns[("Rotation", ax)]) for ax in rot_axes])
+        # One (N, 7) array per body filled column by column (file units for now): fewer full-size
+        # copies than stacking position and rotation blocks first.
+        pose_raw = np.empty((n, 7))
+        for c, ax in enumerate("XYZ"):
+            pose_raw[:, c] = _col(table, x.columns[("Position", ax)])
+        if rotation_type == "Quaternion":
+            for c, ax in zip((4, 5, 6, 3), "XYZW", strict=True):
+                pose_raw[:, c] = _col(table, x.columns[("Rotation", ax)])
+            rot = pose_raw[:, 3:]
+        else:
+            rot = np.column_stack([_col(table, x.columns[("Rotation", ax)]) for ax in "XYZ"])
+            pose_raw[:, 3:] = np.nan
         err_col = next((x.columns[(q, "")] for q in _ERROR_QUANTITIES if (q, "") in x.columns), None)
         err = _col(table, err_col) if err_col is not None else None
-        raw_rigid.append((x, pos, rot, err))
-        raw_positions.append(pos)
+        raw_rigid.append((x, pose_raw, rot, err))
+        raw_positions.append(pose_raw[:, :3])
 
     declared_unit = header.get("Length Units", "")
     if declared_unit:
@@ -630,15 +639,13 @@ def read_motive_csv(path: Path | str) -> MocapData:
         unit_source = "inferred"
 
     bodies: dict[str, BodyTrack] = {}
-    for x, pos, rot, err in raw_rigid:
-        pose = np.empty((n, 7))
-        np.multiply(pos, scale, out=pose[:, :3])
+    for x, pose, rot, err in raw_rigid:
+        if scale != 1.0:
+            pose[:, :3] *= scale
         if rotation_type == "Quaternion":
-            pose[:, 3] = rot[:, 3]
-            pose[:, 4:] = rot[:, :3]
             finite = np.isfinite(pose)
         else:
-            finite = np.concatenate([np.isfinite(pos), np.isfinite(rot)], axis=1)
+            finite = np.concatenate([np.isfinite(pose[:, :3]), np.isfinite(rot)], axis=1)
         present = np.asarray(finite.all(axis=1), dtype=np.bool_)
         if not present.all():
             partial = ~present & finite.any(axis=1)
@@ -650,7 +657,6 @@ def read_motive_csv(path: Path | str) -> MocapData:
         if rotation_type != "Quaternion":
             axis_index = {"X": 0, "Y": 1, "Z": 2}
             angles = rot[present][:, [axis_index[c] for c in rotation_type]]
-            pose[:, 3:] = np.nan
             if angles.size:
                 pose[present, 3:] = Rotation.from_euler(rotation_type, angles, degrees=True).as_quat()[
                     :, [3, 0, 1, 2]
