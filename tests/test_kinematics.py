@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -159,7 +161,7 @@ def test_pose_and_jacobian_are_continuous_through_straight() -> None:
     np.testing.assert_allclose(dT0[2, :3, 3], [0, 0, 1], atol=0)
 
 
-def central_difference(f, q: np.ndarray, h: float = 1e-7) -> np.ndarray:  # type: ignore[no-untyped-def]
+def central_difference(f: Callable[[np.ndarray], np.ndarray], q: np.ndarray, h: float = 1e-7) -> np.ndarray:
     out = []
     for j in range(3):
         e = np.zeros(3)
@@ -212,7 +214,7 @@ def test_camera_jacobian_matches_finite_differences(q: np.ndarray) -> None:
     for k in range(3):
         T, dT = camera_transform_jacobian(q, robot, k)
         np.testing.assert_allclose(T, camera_transform(q, robot, k), atol=1e-15)
-        fd = central_difference(lambda x, k=k: camera_transform(x, robot, k), q)
+        fd = central_difference(functools.partial(camera_transform, robot=robot, camera_index=k), q)
         np.testing.assert_allclose(dT, fd, atol=2e-8 * max(1.0, np.abs(dT).max()))
 
 

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from softpipe.errors import ArgumentError, ProjectionError
 from softpipe.geometry import invert_transform
 from softpipe.kinematics import Camera, Robot, Segment, camera_poses, chain_transforms
-from softpipe.projection import ProjectionResult, project, segment_cameras
+from softpipe.projection import Method, ProjectionResult, project, segment_cameras
 
 
 def mount(rng: np.random.Generator) -> np.ndarray:
@@ -197,8 +197,9 @@ def test_untracked_frames_give_nan_and_do_not_disturb_the_rest() -> None:
     T[3, 0] = np.nan  # camera on segment 1 lost: the whole chain is unknown at frame 3
     T[5, 2] = np.nan  # tip camera lost: only segment 3 unknown at frame 5
     T[7, 1, 0, 0] = np.nan  # one NaN entry is enough
-    for method in ("batched", "scipy"):
-        res = project(T, robot, method=method)  # type: ignore[arg-type]
+    methods: tuple[Method, ...] = ("batched", "scipy")
+    for method in methods:
+        res = project(T, robot, method=method)
         assert np.isnan(res.q[3]).all() and not res.converged[3].any()
         assert np.isnan(res.q[5, 2]).all() and np.isfinite(res.q[5, :2]).all()
         assert np.isnan(res.q[7, 1:]).all() and np.isfinite(res.q[7, 0]).all()
