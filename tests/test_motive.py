@@ -274,6 +274,19 @@ def test_name_encodings(tmp_path: Path, encoding: str) -> None:
     np.testing.assert_array_equal(data.bodies["Körper"].pose, read_motive_csv(path).bodies["Körper"].pose)
 
 
+def test_multiline_take_notes(good_csv: Path) -> None:
+    # A quoted Take Notes cell may hold line breaks: rows and lines differ from there on.
+    edit(good_csv, "Take Notes,,", 'Take Notes,"first line\r\nsecond line",')
+    data = read_motive_csv(good_csv)
+    assert data.header["Take Notes"] == "first line\r\nsecond line" and len(data.bodies["b"]) == 10
+    rows = raw_rows(good_csv)
+    rows[8][4] = "abc"  # second data row, now on line 10
+    with good_csv.open("w", newline="") as fh:
+        csv.writer(fh, lineterminator="\r\n").writerows(rows)
+    with pytest.raises(MotiveCSVError, match=r"line 10, column 5: found 'abc'"):
+        read_motive_csv(good_csv)
+
+
 def test_untyped_extra_column_ignored_with_warning(tmp_path: Path) -> None:
     path = write_motive_csv(tmp_path / "a.csv", {"b": make_body("b", n=5, gaps=False)})
     rows = raw_rows(path)

@@ -81,8 +81,10 @@ def _err(path: Path, where: str, msg: str) -> MotiveCSVError:
     return MotiveCSVError(f"{path}{':' + where if where else ''}: {msg}")
 
 
-def _read_head(path: Path) -> tuple[list[list[str]], list[int], str]:
-    """The first lines as CSV cells, the byte offset after each line, and the text encoding."""
+def _read_head(path: Path) -> tuple[list[list[str]], list[int], list[int], str]:
+    """The first rows as CSV cells, the 1-based line each row ends on, the byte offset after each
+    line, and the text encoding. Rows and lines differ only when a quoted cell (Take Notes) holds
+    line breaks."""
     raw = bytearray()
     offsets: list[int] = []
     with path.open("rb") as fh:
@@ -99,8 +101,13 @@ def _read_head(path: Path) -> tuple[list[list[str]], list[int], str]:
         # Motive on Windows may write names in the ANSI code page.
         encoding = "cp1252"
         text = bytes(raw).decode(encoding, errors="replace")
-    rows = [[c.strip() for c in r] for r in csv.reader(io.StringIO(text, newline=""))]
-    return rows, offsets, encoding
+    reader = csv.reader(io.StringIO(text, newline=""))
+    rows: list[list[str]] = []
+    row_end: list[int] = []
+    for r in reader:
+        rows.append([c.strip() for c in r])
+        row_end.append(reader.line_num)
+    return rows, row_end, offsets, encoding
 
 
 def _legacy_version(rows: list[list[str]]) -> str | None:
@@ -289,7 +296,9 @@ def _locate_line(
 ) -> int | None:
     """Physical line number (1-based) of a bad data row, found by rescanning the file (error path only)."""
     with path.open("r", encoding=encoding, errors="replace", newline="") as fh:
-        for lineno, row in enumerate(csv.reader(fh), start=1):
+        reader = csv.reader(fh)
+        for row in reader:
+            lineno = reader.line_num  # physical line, also after a multi-line quoted header cell
             if lineno < first_data_line:
                 continue
             if predicate_text is not None and ",".join(row) == predicate_text:
@@ -436,7 +445,7 @@ def read_motive_csv(path: Path | str) -> MocapData:
     path = Path(path)
     if not path.is_file():
         raise _err(path, "", "file not found; expected a Motive CSV export")
-    rows, offsets, encoding = _read_head(path)
+    rows, row_end, offsets, encoding = _read_head(path)
     if not rows or not any(rows[0]):
         raise _err(path, "line 1", "file is empty; expected a Motive CSV export")
     legacy = _legacy_version(rows)
@@ -472,11 +481,13 @@ def read_motive_csv(path: Path | str) -> MocapData:
         )
 
     a = _find_axis_row(path, rows)
+    axis_line = row_end[a]  # 1-based line of the 'Frame,Time (Seconds),...' row
+    data_line = axis_line + 1  # 1-based line of the first data row
     if a < 5:
         raise _err(
             path,
-            f"line {a + 1}",
-            f"column header row is line {a + 1}; expected the Type, Name, ID and "
+            f"line {axis_line}",
+            f"column header row is line {axis_line}; expected the Type, Name, ID and "
             "quantity rows above it (line 7 in a 1.2x export)",
         )
     table_rows = [list(r) for r in rows[a - 4 : a + 1]]
@@ -484,13 +495,13 @@ def read_motive_csv(path: Path | str) -> MocapData:
     width = max(max(len(r) for r in table_rows), len(first_data))
     for r in table_rows:
         r.extend([""] * (width - len(r)))
-    line0 = a - 3  # 1-based line number of the Type row
+    line0 = row_end[a - 4]  # 1-based line number of the Type row
     labels = [r[1] for r in table_rows[:3]]
     if any(lab and lab != want for lab, want in zip(labels, ("Type", "Name", "ID"), strict=True)):
         raise _err(path, f"lines {line0}-{line0 + 2}", f"row labels are {labels}; expected Type, Name, ID")
     time_label = table_rows[4][1]
     if not time_label.startswith("Time"):
-        raise _err(path, f"line {a + 1}, column 2", f"found {time_label!r}; expected 'Time (Seconds)'")
+        raise _err(path, f"line {axis_line}, column 2", f"found {time_label!r}; expected 'Time (Seconds)'")
 
     assets = _collect_assets(path, table_rows, line0, warnings)
     if not assets:
@@ -509,11 +520,13 @@ def read_motive_csv(path: Path | str) -> MocapData:
     export_rate = _parse_rate(path, header, "Export Frame Rate")
 
     include = sorted({j for x in assets for j in x.columns.values()})
-    offset = offsets[a] if a < len(offsets) else offsets[-1]
-    table = _read_block(path, offset, width, include, 0, 1, encoding, a + 2)
+    offset = offsets[axis_line - 1]
+    table = _read_block(path, offset, width, include, 0, 1, encoding, data_line)
     n = table.num_rows
     if n == 0:
-        raise _err(path, f"line {a + 2}", "no data rows after the column header; expected one row per frame")
+        raise _err(
+            path, f"line {data_line}", "no data rows after the column header; expected one row per frame"
+        )
     total = header.get("Total Exported Frames", "")
     if total.isdigit() and int(total) != n:
         raise _err(
@@ -526,14 +539,14 @@ def read_motive_csv(path: Path | str) -> MocapData:
     frame_arr = table.column("c0")
     if frame_arr.null_count:
         k = int(np.flatnonzero(np.asarray(frame_arr.is_null().to_numpy(zero_copy_only=False)))[0])
-        raise _err(path, f"line {a + 2 + k}", "empty Frame cell; expected an integer frame number")
+        raise _err(path, f"line {data_line + k}", "empty Frame cell; expected an integer frame number")
     frames = np.asarray(frame_arr.to_numpy(), dtype=np.int64)
     steps = np.diff(frames)
     if np.any(steps <= 0):
         k = int(np.flatnonzero(steps <= 0)[0]) + 1
         raise _err(
             path,
-            f"line {a + 2 + k}",
+            f"line {data_line + k}",
             f"Frame {frames[k]} follows {frames[k - 1]}; expected increasing frame numbers",
         )
     times = _col(table, 1)
@@ -579,7 +592,7 @@ def read_motive_csv(path: Path | str) -> MocapData:
                 k = int(np.flatnonzero(dev > tolerance)[0])
                 raise _err(
                     path,
-                    f"line {a + 2 + k}",
+                    f"line {data_line + k}",
                     f"Time {times[k]:.6f} s disagrees with Frame {frames[k]} at the export rate "
                     f"{export_rate:g} Hz by {dev[k] * 1e3:.2f} ms (relative to the first row); expected at "
                     "most 1 ms (millisecond rounding)",
@@ -670,7 +683,7 @@ def read_motive_csv(path: Path | str) -> MocapData:
             k = int(np.flatnonzero(off)[0])
             raise _err(
                 path,
-                f"line {a + 2 + k}",
+                f"line {data_line + k}",
                 f"rigid body '{x.name}' quaternion has norm {norm[k]:.6g}; expected a unit quaternion",
             )
         mme = None
