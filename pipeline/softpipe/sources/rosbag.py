@@ -135,7 +135,7 @@ class _Bag:
 
     def format_version(self) -> str:
         if not self.reader.is2:
-            return "2.0"  # the only ROS1 bag version rosbags (and rosbag since ROS C-Turtle) reads
+            return "2.0"  # rosbags reads ROS1 bag format 2.0 only
         meta = self.paths[0] / "metadata.yaml" if self.paths[0].is_dir() else None
         if meta is not None and meta.is_file():
             try:
