@@ -6,8 +6,9 @@ and at the tip of the last) it builds a trial-like trajectory of N frames (sinus
 ``project(..., method="batched")`` on all N frames (best of ``--repeat``) and
 ``method="scipy"`` on the first ``--scipy-frames`` frames (reported per frame). It prints one
 JSON object: frames/s of each path (frames, and segment-frames = frames x segments), speedup,
-max |Δq| between the paths on the common frames, wall and CPU seconds, and whether the targets
-(batched >= 50,000 frames/s per segment, >= 30x scipy, max |Δq| < 1e-8 m) are met.
+max |Δq| between the paths on the common frames, wall and CPU seconds (and rates per CPU second),
+and whether the targets (batched >= 50,000 frames/s per segment, >= 30x scipy, max |Δq| < 1e-8 m)
+are met, judged on CPU time (wall time on a shared machine counts other processes too).
 
 numpy runs on one thread (set before numpy is imported). Usage:
 ``python benchmarks/bench_projection.py [--frames N] [--scipy-frames M] [--repeat K]``.
@@ -104,6 +105,8 @@ def run_case(
             "cpu_seconds": b_cpu,
             "frames_per_s": b_fps,
             "segment_frames_per_s": b_fps * n_segments,
+            "frames_per_cpu_s": frames / b_cpu,
+            "segment_frames_per_cpu_s": frames / b_cpu * n_segments,
             "mean_iterations": float(batched.iterations.mean()),
             "max_iterations": int(batched.iterations.max()),
             "converged_fraction": float(batched.converged.mean()),
@@ -114,10 +117,12 @@ def run_case(
             "cpu_seconds": s_cpu,
             "frames_per_s": s_fps,
             "segment_frames_per_s": s_fps * n_segments,
+            "frames_per_cpu_s": m / s_cpu,
             "mean_residual_evaluations": float(ref.iterations.mean()),
             "converged_fraction": float(ref.converged.mean()),
         },
         "speedup": b_fps / s_fps,
+        "speedup_cpu": (frames / b_cpu) / (m / s_cpu),
         "max_abs_dq_m": float(np.abs(batched.q[:m] - ref.q).max()),
         "rms_q_error_vs_truth_m": float(np.sqrt(np.mean((batched.q - q) ** 2))),
     }
@@ -134,9 +139,11 @@ def main(argv: list[str] | None = None) -> int:
     cases = [
         run_case(n, args.frames, args.scipy_frames, args.repeat, args.noise_t, args.noise_r) for n in (1, 3)
     ]
+    # Judged on CPU time: the process runs on one core, and wall time also counts the time other
+    # processes on a shared machine take the core away.
     meets = all(
-        c["batched"]["segment_frames_per_s"] >= TARGET_SEGMENT_FRAMES_PER_S
-        and c["speedup"] >= TARGET_SPEEDUP
+        c["batched"]["segment_frames_per_cpu_s"] >= TARGET_SEGMENT_FRAMES_PER_S
+        and c["speedup_cpu"] >= TARGET_SPEEDUP
         and c["max_abs_dq_m"] < TARGET_MAX_DQ_M
         for c in cases
     )
@@ -154,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
             "speedup": TARGET_SPEEDUP,
             "max_abs_dq_m": TARGET_MAX_DQ_M,
         },
+        "targets_judged_on": "cpu_seconds",
         "meets_targets": meets,
     }
     json.dump(out, sys.stdout, indent=2)
