@@ -13,7 +13,7 @@ length ``L = L0 + δL``, the pose of the segment tip ``Si`` in its base ``S(i-1)
 
 which is the paper's eq. (1) with the 0/0 at Δ = 0 removed: f1 and f2 (and their derivatives
 g1 = f1', g2 = f2' with respect to u) are entire functions of u = θ², evaluated with a Taylor
-series for u < 4 and the closed forms above it, so pose and Jacobian are smooth in (Δx, Δy)
+series for u < 2.25 and the closed forms above it, so pose and Jacobian are smooth in (Δx, Δy)
 through the straight configuration. Bends up to θ = 2π and beyond are valid.
 
 A frame at arc length ``l`` along a segment of rest length ``L0`` (the camera's ``Sč`` frame,
