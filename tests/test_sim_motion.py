@@ -47,7 +47,8 @@ def test_calibration_move_then_straight_at_t0() -> None:
     off = m.base_offset(m.frame_times())
     assert off[0, 0] == pytest.approx(-0.075) and np.all(off[:, 1:] == 0)
     assert np.all(np.diff(off[:, 0]) >= 0)  # monotone sideways move along base x
-    np.testing.assert_allclose(off[29:], 0.0, atol=1e-15)  # at S0 from the last calibration frame on
+    assert np.all(off[18:] == 0.0)  # resting at S0 from 60 % of the move to t0 and after
+    assert np.all(off[4:18, 0] > off[0, 0]) and np.all(off[:4, 0] == off[0, 0])  # still, then moving
     q = m.q(m.frame_times())
     np.testing.assert_allclose(q[:31], 0.0, atol=1e-15)  # straight through the move and at t0
     assert q[:, 0, 2].max() == pytest.approx(0.08 * 0.15, rel=1e-3)  # δL up to 8 % of L0

@@ -53,6 +53,7 @@ TABLE_I: dict[str, Trajectory] = {
 PAPER_DIAMETER_M = 0.020
 PAPER_LENGTH_M = 0.15
 START_POSITION_STD_M = (0.5, 0.2, 0.4)
+CALIB_MOVE_START, CALIB_MOVE_END = 0.1, 0.6  # fractions of t0 between which the base moves
 START_EULER_XYZ_STD_RAD = (0.05, 0.13, 1.17)
 
 
@@ -109,13 +110,14 @@ class Motion:
     """A whole trial's motion on the motion clock ``tau`` (s).
 
     ``calib_frames`` frames of lateral move (base translating by ``baseline_m`` along the base x,
-    straight robot, min-jerk, ending at S0 at ``t0``), then ``n_t`` trajectory frames at ``fps``.
+    straight robot, min-jerk between 10 % and 60 % of t0, resting at S0 from there to ``t0``),
+    then ``n_t`` trajectory frames at ``fps``.
     """
 
     segments: tuple[SegmentMotion, ...]
     fps: float = 30.0
     n_t: int = 120
-    calib_frames: int = 30
+    calib_frames: int = 60
     baseline_m: float = 0.05
 
     def __post_init__(self) -> None:
@@ -170,10 +172,10 @@ class Motion:
         t = np.asarray(tau, dtype=np.float64)
         out = np.zeros((*t.shape, 3))
         if self.calib_frames > 0:
-            # Still for the first sixth of the move, moving, still for the last sixth: SLAM sees
-            # a few steady frames at each end.
-            span = max(self.t0 - 1.0 / self.fps, 1e-9)
-            s = (t / span - 1.0 / 6) / (2.0 / 3)
+            # Still for the first tenth, moving until 60 % of the way to t0, then still: the base
+            # must rest for a while before t0, where S0 is read off its motion-capture body
+            # (and a real robot is fixed to its mount before the trajectory starts).
+            s = (t / self.t0 - CALIB_MOVE_START) / (CALIB_MOVE_END - CALIB_MOVE_START)
             out[..., 0] = -self.baseline_m * (1.0 - min_jerk(s))
         return out
 

@@ -1,12 +1,12 @@
 """Study presets: the trials ``softpipe simulate --study NAME`` writes, as :class:`TrialPlan` lists.
 
 - ``paper-sim``: the seed paper's simulation study. 3 Table I trajectories x L0 in {0.15, 0.30,
-  1.00} m x 7 start poses in a furnished room; 640x480, 30 calibration + 120 trajectory frames,
+  1.00} m x 7 start poses in a furnished room; 640x480, 60 calibration + 120 trajectory frames,
   inextensible PCC segment, d scaled with L0 (``motion.delta_radius_for_length``).
 - ``paper-lab``: the lab set-up. L0 = 0.11 m, d = 21 mm, extensible, hanging from the top of a
   750 mm cage above printed checkerboards; Pi camera v2 at 1080p; the variable-curvature rod
   with gravity sag; 3 trajectories x 2 runs.
-- ``demo``: one small lab-like trial at 640x480 (a few MB), with a ROS2 bag beside the CSV.
+- ``demo``: one small lab-like trial at 640x360 (well under 2 MB), with a ROS2 bag beside the CSV.
 - ``multi-segment``: three 0.15 m segments, a camera at each tip, in the room; 3 trajectories.
 
 Scene frame E is z-up (``softpipe.sim.scenes``); the motion-capture world W is Motive's Y-up
@@ -164,7 +164,7 @@ def paper_sim(
             d = delta_radius_for_length(L0)
             segs, cams = _single(L0, d, False)
             motion = Motion(
-                (SegmentMotion(trajectory(tname), L0),), n_t=n_t, calib_frames=30, baseline_m=0.5 * L0
+                (SegmentMotion(trajectory(tname), L0),), n_t=n_t, calib_frames=60, baseline_m=0.5 * L0
             )
             for p in range(n_poses):
                 name = f"sim_{tname}_L{round(L0 * 100):03d}_p{p}"
@@ -196,7 +196,7 @@ def paper_lab(seed: int, runs: int = 2, n_t: int = 120) -> list[TrialPlan]:
         motion = Motion(
             (SegmentMotion(trajectory(tname), 0.11, elongation=0.08),),
             n_t=n_t,
-            calib_frames=30,
+            calib_frames=60,
             baseline_m=0.05,
         )
         for run in range(1, runs + 1):
@@ -221,12 +221,12 @@ def paper_lab(seed: int, runs: int = 2, n_t: int = 120) -> list[TrialPlan]:
 
 
 def demo(seed: int) -> list[TrialPlan]:
-    """One small lab-like trial (640x480, 150 frames), with a ROS2 bag."""
+    """One small lab-like trial (640x360, 180 frames), with a ROS2 bag."""
     segs, cams = _single(0.11, 0.021, True)
     motion = Motion(
         (SegmentMotion(trajectory("traj2"), 0.11, elongation=0.08),),
         n_t=120,
-        calib_frames=30,
+        calib_frames=60,
         baseline_m=0.05,
     )
     cam = PinholeCamera.pi_camera_v2(640, 360)
@@ -263,7 +263,7 @@ def multi_segment(seed: int, n_t: int = 120) -> list[TrialPlan]:
         motion = Motion(
             tuple(SegmentMotion(tr, L0, angle_rad=2 * math.pi * i / 3, scale=0.6) for i in range(3)),
             n_t=n_t,
-            calib_frames=30,
+            calib_frames=60,
             baseline_m=0.5 * L0,
         )
         plans.append(

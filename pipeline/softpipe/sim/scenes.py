@@ -155,12 +155,17 @@ def _surface(rng: np.random.Generator, width: int, height: int) -> Image:
     for _ in range(ny):
         row = [tile[:: int(rng.choice([-1, 1])), :: int(rng.choice([-1, 1]))] for _ in range(nx)]
         rows.append(np.concatenate(row, axis=1))
-    big = np.concatenate(rows, axis=0)[:height, :width].astype(np.float32) * tint
-    # A smooth brightness gradient: walls are not evenly lit.
-    gy, gx = np.mgrid[0:height, 0:width].astype(np.float32)
+    big = np.concatenate(rows, axis=0)[:height, :width]
+    # A smooth brightness gradient (walls are not evenly lit), separable in x and y, folded with
+    # the tint into one multiply per channel.
     a, b = rng.normal(0, 0.15, 2)
-    shade = 1.0 + a * (gx / max(width, 1) - 0.5) + b * (gy / max(height, 1) - 0.5)
-    return np.clip(big * shade[:, :, None], 0, 255).astype(np.uint8)
+    gx = (a * (np.arange(width, dtype=np.float32) / max(width, 1) - 0.5)).astype(np.float32)
+    gy = (b * (np.arange(height, dtype=np.float32) / max(height, 1) - 0.5)).astype(np.float32)
+    shade = 1.0 + gy[:, None] + gx[None, :]
+    out = np.empty((height, width, 3), np.uint8)
+    for c in range(3):
+        out[:, :, c] = np.clip(big[:, :, c] * (shade * tint[c]), 0, 255)
+    return out
 
 
 def _paste_photos(tex: Image, rng: np.random.Generator, count: int, size_frac: tuple[float, float]) -> Image:
