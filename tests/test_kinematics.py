@@ -141,6 +141,21 @@ def test_series_and_closed_branches_agree_at_the_switch() -> None:
     )
 
 
+def test_pose_and_jacobian_are_continuous_across_the_switch() -> None:
+    from softpipe.kinematics import _SERIES_U_MAX
+
+    theta_switch = math.sqrt(_SERIES_U_MAX)
+    eps = 1e-12
+    q = np.array([q_from_polar(theta_switch * (1 + s), 0.7, 0.01) for s in (-eps, 0.0, eps)])
+    T, dT = segment_transform_jacobian(q, L0, D)
+    # From the series branch (just below) to the closed forms (at and above) the change of T is its
+    # derivative times the step: no jump beyond rounding.
+    dq = q[2] - q[0]
+    np.testing.assert_allclose(T[2] - T[0], np.einsum("jrc,j->rc", dT[1], dq), atol=2e-15)
+    # The Jacobian changes by the same amount on both half-steps, one of which crosses the switch.
+    np.testing.assert_allclose(dT[1] - dT[0], dT[2] - dT[1], atol=1e-13)
+
+
 def test_pose_and_jacobian_are_continuous_through_straight() -> None:
     # Δ from 0 through 1e-12 ... 1e-3 along a fixed direction: no NaN, no jump.
     deltas = np.concatenate([[0.0], np.logspace(-14, -3, 45)])
