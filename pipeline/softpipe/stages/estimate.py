@@ -52,6 +52,12 @@ class EstimateParams(BaseModel):
         "auto",
         description="auto: the calibration baseline when trial.yaml gives one, else the kinematics",
     )
+    calibration_slack_frames: int = Field(
+        2,
+        ge=0,
+        description="auto scale: use the calibration baseline only when SLAM tracks the move from at most "
+        "this many frames after its first frame",
+    )
     projection_method: Literal["batched", "scipy"] = "batched"
     backbone_samples: int = Field(20, ge=2, le=200, description="backbone points per segment")
     orbslam3: dict[str, Any] = Field(default_factory=dict, description="ORB-SLAM3 backend parameters")
@@ -84,7 +90,12 @@ def _read_ingest(interim_dir: Path) -> tuple[dict[str, Any], Path]:
     return doc, trial_dir
 
 
-def _backend_params(params: EstimateParams, camera: str, trial_dir: Path) -> dict[str, Any]:
+def _backend_params(params: EstimateParams, camera: str, t_camera_ns: NDArray[np.int64]) -> dict[str, Any]:
+    """The backend's parameter group; for replay, the camera's trajectory file and frame times.
+
+    A replayed trajectory file is stamped on the camera clock (video PTS or the timestamps file),
+    as an external SLAM run on the same video writes it.
+    """
     if params.backend == "replay":
         if camera not in params.replay:
             raise SlamError(
@@ -92,7 +103,10 @@ def _backend_params(params: EstimateParams, camera: str, trial_dir: Path) -> dic
                 f"give --replay {camera}=<file> (TUM or EuRoC)"
             )
         path = Path(params.replay[camera])
-        return {"file": str(path if path.is_absolute() else Path.cwd() / path)}
+        return {
+            "trajectory": str(path if path.is_absolute() else Path.cwd() / path),
+            "frame_t_ns": [int(t) for t in t_camera_ns],
+        }
     return dict(getattr(params, params.backend))
 
 
@@ -148,7 +162,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             warnings.append(f"camera {cam.name}: {note}")
         backend = get_backend(params.backend)
         track = backend.run(
-            _frames(files.video), cast(Any, intr), _backend_params(params, cam.name, trial_dir)
+            _frames(files.video),
+            cast(Any, intr),
+            _backend_params(params, cam.name, fdf["t_camera_ns"].to_numpy()),
         )
         if len(track) != len(fdf) or not np.array_equal(track.frame, fdf["frame"].to_numpy()):
             raise SlamError(
@@ -186,6 +202,18 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 "calibration.baseline_m"
             )
         T_slam = track.T_slam_C
+        if use_calib and params.scale == "auto":
+            assert calib is not None
+            # The baseline is the metric length of the whole move; when SLAM initialises part-way
+            # through it, the SLAM length of the tracked part cannot be compared with it.
+            tracked_move = np.flatnonzero(posed[calib.first_frame : calib.last_frame + 1])
+            first_ok = calib.first_frame + int(tracked_move[0]) if tracked_move.size else None
+            if first_ok is None or first_ok > calib.first_frame + params.calibration_slack_frames:
+                use_calib = False
+                warnings.append(
+                    f"camera {cam.name}: SLAM tracked the calibration move only from frame {first_ok} "
+                    f"(move {calib.first_frame}..{calib.last_frame}); scale from the kinematics instead"
+                )
         if use_calib:
             assert calib is not None and calib.baseline_m is not None
             scale, diag = align.scale_from_baseline(

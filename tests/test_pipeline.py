@@ -1,0 +1,158 @@
+"""The pipeline end to end on a tiny simulated trial: ingest -> estimate -> evaluate -> report."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from softpipe.geometry import transform_from_pose7
+from softpipe.sources.tables import write_json
+from softpipe.stages.batch import run_stage_batch
+
+POSE = ["tx", "ty", "tz", "qw", "qx", "qy", "qz"]
+
+
+@pytest.fixture(scope="module")
+def tiny_raw(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A constant-curvature single-segment trial, 30 calibration + 60 trajectory frames, 640x360."""
+    from softpipe.sim import presets
+    from softpipe.sim.motion import Motion, SegmentMotion, trajectory
+    from softpipe.stages.simulate import write_trial
+
+    (plan,) = presets.demo(seed=3)
+    motion = Motion(
+        (SegmentMotion(trajectory("traj2"), 0.11, elongation=0.05),), n_t=60, calib_frames=30, baseline_m=0.05
+    )
+    plan = dataclasses.replace(
+        plan, name="tiny", motion=motion, deformation="pcc", write_bag=False, dropped_frames=0
+    )
+    root = tmp_path_factory.mktemp("raw")
+    write_trial(plan, root)
+    return root
+
+
+def _quiet(msg: str) -> None:
+    pass
+
+
+def _path_length(p: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+def test_replayed_truth_recovers_the_configuration(tiny_raw: Path, tmp_path: Path) -> None:
+    """Truth camera poses, moved into an arbitrary similarity frame, are projected back exactly."""
+    from softpipe.sources.trajectory import Trajectory, write_tum
+    from softpipe.stages.estimate import EstimateParams, run_estimate
+    from softpipe.stages.evaluate import EvaluateParams, run_evaluate
+    from softpipe.stages.ingest import IngestParams, run_ingest
+
+    interim = tmp_path / "interim"
+    run_ingest(tiny_raw / "tiny", IngestParams(), interim)
+    frames = pd.read_parquet(interim / "frames.parquet")
+    truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
+    T_S0_C = transform_from_pose7(truth[POSE].to_numpy())
+    rng = np.random.default_rng(1)
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    s, t = 7.3, rng.normal(size=3)
+    T_slam = T_S0_C.copy()
+    T_slam[:, :3, :3] = R @ T_S0_C[:, :3, :3]
+    T_slam[:, :3, 3] = s * (T_S0_C[:, :3, 3] @ R.T) + t
+    t_cam = frames.sort_values("frame")["t_camera_ns"].to_numpy()
+    tum = tmp_path / "tip.tum"
+    write_tum(tum, Trajectory(t_cam[truth["frame"].to_numpy()], T_slam))
+
+    processed = tmp_path / "processed"
+    res = run_estimate(interim, EstimateParams(backend="replay", replay={"tip": str(tum)}), processed)
+    info = res.cameras["tip"]
+    assert info["tracked_fraction"] == 1.0
+    assert info["scale_source"] == "calibration"
+    assert info["scale"] == pytest.approx(1 / s, rel=0.02)
+
+    shape = pd.read_parquet(processed / "shape.parquet").sort_values("frame")
+    q_true = pd.read_parquet(tiny_raw / "tiny" / "truth" / "q.parquet").sort_values("frame")
+    merged = shape.merge(q_true, on=["frame", "segment"], suffixes=("", "_true"))
+    assert len(merged) == 60, (sorted(set(range(30, 90)) - set(merged.frame)), len(shape), shape.frame.min())
+    # a 2 % scale error becomes a small elongation error; bending is scale-free in rotation
+    assert np.abs(merged["dx"] - merged["dx_true"]).max() < 1e-3
+    assert np.abs(merged["dy"] - merged["dy_true"]).max() < 1e-3
+    assert np.abs(merged["dl"] - merged["dl_true"]).max() < 0.03 * 0.11
+
+    report = tmp_path / "report"
+    run_evaluate(processed, interim, EvaluateParams(), report)
+    m = json.loads((report / "metrics.json").read_text())["cameras"]["tip"]
+    gt_valid = pd.read_parquet(interim / "groundtruth.parquet").query("frame >= 30")["valid"]
+    assert m["frames_evaluated"] == int(gt_valid.sum()) >= 45  # occlusion gaps invalidate a few
+    assert m["projected"]["e_theta_z_rad"] < 0.01
+    # independent recomputation of e_t from the written series
+    series = pd.read_parquet(report / "series.parquet")
+    gt = series[(series.kind == "groundtruth")].sort_values("frame")
+    pj = series[(series.kind == "projected")].sort_values("frame")
+    both = gt.merge(pj, on="frame", suffixes=("_g", "_p"))
+    both = both[both.valid_g & both.valid_p]
+    d = both[["tx_g", "ty_g", "tz_g"]].to_numpy() - both[["tx_p", "ty_p", "tz_p"]].to_numpy()
+    e_t = (
+        100 * np.sqrt(np.mean(np.sum(d**2, axis=1))) / _path_length(both[["tx_g", "ty_g", "tz_g"]].to_numpy())
+    )
+    assert m["projected"]["e_t_percent"] == pytest.approx(e_t, rel=1e-9)
+
+
+def test_pipeline_end_to_end_with_orbslam3(tiny_raw: Path, tmp_path: Path) -> None:
+    pytest.importorskip("pyorbslam3")
+    from softpipe.stages.report import ReportParams, run_report
+
+    raw = tmp_path / "raw"
+    shutil.copytree(tiny_raw / "tiny", raw / "tiny")
+    broken = raw / "broken"
+    broken.mkdir()
+    (broken / "trial.yaml").write_text("schema_version: 1\nrobot: {segments: []}\n")
+    interim, processed, trials = tmp_path / "interim", tmp_path / "processed", tmp_path / "reports" / "trials"
+    out = run_stage_batch("ingest", raw, interim, None, progress=_quiet)
+    assert {o.trial: o.status for o in out} == {"broken": "failed", "tiny": "done"}
+    run_stage_batch("estimate", interim, processed, None, progress=_quiet)
+    run_stage_batch("evaluate", processed, trials, None, interim_root=interim, progress=_quiet)
+    res = run_report(trials, ReportParams(pdf=True), tmp_path / "reports")
+    assert res.trials == 2 and res.failed == 1
+
+    doc = json.loads((trials / "tiny" / "metrics.json").read_text())
+    cam = doc["cameras"]["tip"]
+    for part in ("slam", "projected"):
+        for key in ("e_t_percent", "e_R", "e_theta_z_rad"):
+            assert np.isfinite(cam[part][key]), (part, key)
+    assert cam["frames_total"] == 60  # trajectory frames (after the calibration move)
+    assert cam["frames_evaluated"] >= 30
+    html = (tmp_path / "reports" / "index.html").read_text()
+    assert "broken" in html and "failed" in html
+    summary = pd.read_csv(tmp_path / "reports" / "summary.csv")
+    row = summary[summary.trial == "tiny"].iloc[0]
+    assert row["e_t_projected"] == pytest.approx(cam["projected"]["e_t_percent"])
+    # a second run recomputes nothing
+    again = run_stage_batch("ingest", raw, interim, None, progress=_quiet)
+    assert {o.trial: o.status for o in again} == {"broken": "skipped", "tiny": "skipped"}
+
+
+def test_failed_estimate_is_reported_not_crashed(tmp_path: Path) -> None:
+    from softpipe.stages.report import ReportParams, run_report
+
+    processed = tmp_path / "processed" / "t1"
+    processed.mkdir(parents=True)
+    write_json(
+        processed / "failed.json", {"status": "failed", "stage": "estimate", "reason": "never initialised"}
+    )
+    interim = tmp_path / "interim" / "t1"
+    interim.mkdir(parents=True)
+    trials = tmp_path / "trials"
+    out = run_stage_batch(
+        "evaluate", tmp_path / "processed", trials, None, interim_root=tmp_path / "interim", progress=_quiet
+    )
+    assert out[0].status == "failed"
+    res = run_report(trials, ReportParams(pdf=False), tmp_path / "rep")
+    assert res.failed == 1
+    assert "upstream estimate: never initialised" in (tmp_path / "rep" / "index.html").read_text()
