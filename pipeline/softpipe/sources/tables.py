@@ -61,9 +61,7 @@ class TableSchema:
         return [c.name for c in self.columns]
 
     def arrow_schema(self) -> pa.Schema:
-        return pa.schema(
-            [pa.field(c.name, _ARROW_TYPES[c.dtype], nullable=c.nullable) for c in self.columns]
-        )
+        return pa.schema([pa.field(c.name, _ARROW_TYPES[c.dtype], nullable=c.nullable) for c in self.columns])
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -326,7 +324,9 @@ def write_table(
             f"(missing: {missing or 'none'}, unexpected: {extra or 'none'})"
         )
     try:
-        table = pa.Table.from_pandas(df[schema.column_names], schema=schema.arrow_schema(), preserve_index=False)
+        table = pa.Table.from_pandas(
+            df[schema.column_names], schema=schema.arrow_schema(), preserve_index=False
+        )
     except (pa.ArrowInvalid, pa.ArrowTypeError, ValueError) as err:
         raise TableError(f"{path}: data does not fit table '{schema.name}': {err}") from err
     meta = {
