@@ -38,12 +38,10 @@ def trial(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _digest(folder: Path) -> dict[str, str]:
-    # The ROS2 bag folder is left out: rosbag2 names its .db3 after the temporary folder it was
-    # written in, so its bytes differ between runs although its messages do not.
     return {
         str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
         for p in sorted(folder.rglob("*"))
-        if p.is_file() and p.relative_to(folder).parts[0] != "run"
+        if p.is_file()
     }
 
 

@@ -191,6 +191,43 @@ def _noisy_track(
     return BodyTrack(name, t_ns, pose, valid)
 
 
+def _name_bag_file(bag: Path) -> None:
+    """Give the rosbag2 storage file the bag's own name (``run/run.db3``), reproducibly.
+
+    The bag writer writes into a temporary folder and renames it, and rosbag2 names its .db3
+    after the folder it was opened on, in metadata.yaml and in the database's own metadata
+    row; the file would keep the random temporary name and the trial's bytes would change from
+    run to run. The name is replaced in both places and the database is vacuumed so that no
+    trace of the old name is left in its free pages.
+    """
+    import sqlite3
+
+    meta = bag / "metadata.yaml"
+    dbs = sorted(bag.glob("*.db3"))
+    if len(dbs) != 1:
+        raise SimulationError(
+            f"{bag}: expected one .db3 file in the written bag, found {[p.name for p in dbs]}"
+        )
+    old, want = dbs[0].name, f"{bag.name}.db3"
+    if old == want:
+        return
+    text = meta.read_text(encoding="utf-8")
+    if text.count(old) != 2:
+        raise SimulationError(
+            f"{meta}: expected the storage file name {old} twice (files, relative_file_paths)"
+        )
+    db = bag / want
+    dbs[0].rename(db)
+    meta.write_text(text.replace(old, want), encoding="utf-8")
+    con = sqlite3.connect(db)
+    try:
+        with con:
+            con.execute("UPDATE metadata SET metadata = replace(metadata, ?, ?)", (old, want))
+        con.execute("VACUUM")
+    finally:
+        con.close()
+
+
 def write_trial(plan: TrialPlan, out_dir: Path | str) -> Path:
     """Write one trial folder ``out_dir / plan.name`` (atomically); returns its path."""
     from softpipe.sources.intrinsics import Intrinsics, write_intrinsics
@@ -260,6 +297,7 @@ def write_trial(plan: TrialPlan, out_dir: Path | str) -> Path:
                 for k, b in bodies.items()
             }
             write_rosbag_poses(tmp / "run", shifted, version="ros2")
+            _name_bag_file(tmp / "run")
         calib = plan.motion.calib_frames
         kept_calib = int(np.sum(tl.frame_ids < calib))
         spec = {
