@@ -52,10 +52,14 @@ def assert_same_quaternion(a: np.ndarray, b: np.ndarray) -> None:
 @given(quat, vec3)
 def test_inverse_times_transform_is_identity(q: np.ndarray, t: np.ndarray) -> None:
     T = transform_from_rt(matrix_from_quat_wxyz(q), t)
-    np.testing.assert_allclose(invert_transform(T) @ T, np.eye(4), atol=1e-12)
-    np.testing.assert_allclose(T @ invert_transform(T), np.eye(4), atol=1e-12)
+    # Rounding in the translation grows with its size (here up to ~1.7e3 m).
+    tol = 1e-14 * (1.0 + float(np.linalg.norm(t)))
+    for P in (invert_transform(T) @ T, T @ invert_transform(T)):
+        np.testing.assert_allclose(P[:3, :3], np.eye(3), atol=1e-14)
+        np.testing.assert_allclose(P[:3, 3], 0.0, atol=tol)
+        np.testing.assert_array_equal(P[3], [0.0, 0.0, 0.0, 1.0])
     # Agrees with the general matrix inverse (a value computed another way).
-    np.testing.assert_allclose(invert_transform(T), np.linalg.inv(T), atol=1e-10)
+    np.testing.assert_allclose(invert_transform(T), np.linalg.inv(T), atol=10 * tol)
 
 
 @settings(max_examples=100, deadline=None)
