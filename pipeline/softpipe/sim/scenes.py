@@ -47,6 +47,8 @@ PHOTOS: tuple[str, ...] = (
     "cat",
 )
 SURFACES: tuple[str, ...] = ("brick", "gravel", "grass")
+# The room keeps x < FREE_X_MAX, |y| < FREE_Y_MAX (m) free of furniture: the robots' space.
+FREE_X_MAX, FREE_Y_MAX = 1.6, 2.0
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,19 @@ class Scene:
     quads: list[Quad] = field(default_factory=list)
     textures: list[Image] = field(default_factory=list)
     boards: list[Board] = field(default_factory=list)
+    # Where a camera may be: inside ``free_space`` (lo, hi corners in E) and outside every
+    # obstacle (axis-aligned boxes (lo, hi) in E, conservative for rotated furniture).
+    free_space: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-1e9,) * 3, (1e9,) * 3)
+    obstacles: list[tuple[FloatArray, FloatArray]] = field(default_factory=list)
+
+    def blocked(self, points_E: FloatArray, margin_m: float = 0.05) -> NDArray[np.bool_]:
+        """True for points (N, 3) in E outside the free space or within ``margin_m`` of an obstacle."""
+        p = np.asarray(points_E, dtype=np.float64).reshape(-1, 3)
+        lo, hi = np.asarray(self.free_space[0]), np.asarray(self.free_space[1])
+        out = np.any((p < lo + margin_m) | (p > hi - margin_m), axis=1)
+        for blo, bhi in self.obstacles:
+            out |= np.all((p > blo - margin_m) & (p < bhi + margin_m), axis=1)
+        return np.asarray(out)
 
     def add(
         self, origin: FloatArray, u: FloatArray, v: FloatArray, texture: Image, base: int | None = None
@@ -230,6 +245,8 @@ def _box(
     o = np.array([center_xy[0], center_xy[1], 0.0]) - ex / 2 - ey / 2
     center = o + ex / 2 + ey / 2 + ez / 2
     faces = [(o, ex, ez), (o + ey, ex, ez), (o, ey, ez), (o + ex, ey, ez), (o + ez, ex, ey)]
+    corners = np.array([o + a * ex + b * ey + cz * ez for a in (0, 1) for b in (0, 1) for cz in (0, 1)])
+    scene.obstacles.append((corners.min(axis=0), corners.max(axis=0)))
     for origin, u, v in faces:
         tw, th = _texture_size(float(np.linalg.norm(u)), float(np.linalg.norm(v)), texel_m, cap=1024)
         tex = _surface(rng, tw, th)
@@ -243,8 +260,8 @@ def room_scene(seed: int, size_m: tuple[float, float, float] = (8.0, 6.0, 3.0)) 
     """A furnished room centred on the origin of E, floor at z = 0, of ``size_m`` (x, y, z).
 
     Walls, floor and ceiling carry tiled surfaces with photographs (posters, rugs); boxes of
-    table / shelf / cabinet size stand along the walls and in the far part of the room
-    (x > 1.6 m), keeping the space x < 1.6 m, |y| < 1.6 m free for the robot and its reach.
+    table / shelf / cabinet size stand along the walls and in the far part of the room,
+    keeping the space x < FREE_X_MAX, |y| < FREE_Y_MAX free for the robot and its reach.
     """
     lx, ly, lz = size_m
     if min(size_m) < 2.0:
@@ -270,20 +287,22 @@ def room_scene(seed: int, size_m: tuple[float, float, float] = (8.0, 6.0, 3.0)) 
         _paste_photos(tex, rng, n_posters, (0.15, 0.45) if i >= 2 else (0.1, 0.25))
         scene.add_facing(np.array(o, float), np.array(u, float), np.array(v, float), inside, tex)
     # Furniture: a few along each wall, some in the far half; sizes of tables and cabinets.
-    spots: list[tuple[float, float]] = []
-    for _ in range(60):
+    spots: list[tuple[float, float, tuple[float, float, float]]] = []
+    for _ in range(80):
         if len(spots) >= 11:
             break
         x = rng.uniform(x0 + 0.5, -x0 - 0.5)
         y = rng.uniform(y0 + 0.5, -y0 - 0.5)
-        if x < 1.6 and abs(y) < 1.6:
-            continue  # keep the robot's space free
-        if any(np.hypot(x - a, y - b) < 1.1 for a, b in spots):
-            continue
-        spots.append((x, y))
-    for x, y in spots:
         size = (rng.uniform(0.4, 1.2), rng.uniform(0.4, 0.9), rng.uniform(0.5, 1.9))
+        reach = float(np.hypot(size[0], size[1])) / 2  # any yaw stays within this radius
+        if x - reach < FREE_X_MAX and abs(y) - reach < FREE_Y_MAX:
+            continue  # keep the robot's space free
+        if any(np.hypot(x - a, y - b) < 1.1 for a, b, _ in spots):
+            continue
+        spots.append((x, y, size))
+    for x, y, size in spots:
         _box(scene, rng, (x, y), size, rng.uniform(-0.4, 0.4), texel * 0.75)
+    scene.free_space = ((x0, y0, 0.0), (-x0, -y0, lz))
     return scene
 
 
@@ -332,6 +351,7 @@ def cage_scene(
             a = ((margin + 1 + ii.ravel()) * sq) / w_t
             b = ((margin + 1 + jj.ravel()) * sq) / h_t
             scene.boards.append(Board(board, square_m, scene.quads[q].point(a, b)))
+    scene.free_space = ((-h, -h, 0.0), (h, h, side_m))
     # The lab around the cage.
     room = (4.0, 4.0, 2.6)
     inside = np.array([0.0, 0.0, 1.0])

@@ -155,19 +155,16 @@ def _poses(plan: TrialPlan, robot: Any, tau: FloatArray) -> tuple[FloatArray, Fl
     return q, T_S0_base, T_S0_base[:, None] @ T_base_C
 
 
-def _check_geometry(plan: TrialPlan, T_E_C: FloatArray) -> None:
-    """Refuse trials whose cameras leave the free space of the scene (a wall, under the floor)."""
+def _check_geometry(plan: TrialPlan, scene: Scene, T_E_C: FloatArray) -> None:
+    """Refuse trials whose cameras leave the free space of the scene (walls, furniture, floor)."""
     p = T_E_C[..., :3, 3].reshape(-1, 3)
-    if plan.scene == "room":
-        lo, hi = np.array([-3.8, -2.8, 0.1]), np.array([3.8, 2.8, 2.9])
-    else:
-        lo, hi = np.array([-0.37, -0.37, 0.05]), np.array([0.37, 0.37, 0.75])
-    bad = np.flatnonzero(np.any((p < lo) | (p > hi), axis=1))
+    bad = np.flatnonzero(scene.blocked(p))
     if bad.size:
+        lo, hi = scene.free_space
         raise SimulationError(
             f"trial {plan.name}: camera position {np.round(p[bad[0]], 3).tolist()} m (scene frame) is "
-            f"outside the free space {lo.tolist()}..{hi.tolist()} of the {plan.scene} scene; expected a "
-            "robot that fits the scene (shorter segments or another start pose)"
+            f"outside the free space {list(lo)}..{list(hi)} of the {plan.scene} scene or inside its "
+            "furniture; expected a robot that fits the scene (shorter segments or another start pose)"
         )
 
 
@@ -244,9 +241,9 @@ def write_trial(plan: TrialPlan, out_dir: Path | str) -> Path:
     _, T_S0_base_m, T_S0_C_m = _poses(plan, robot, tl.mocap_tau)
     _, _, T_S0_C_prev = _poses(plan, robot, tl.tau - 1.0 / plan.motion.fps)
     T_E_C = plan.T_E_S0 @ T_S0_C
-    _check_geometry(plan, T_E_C)
-    _check_geometry(plan, plan.T_E_S0 @ T_S0_C_m)
     scene = _scene(plan.scene, plan.scene_seed)
+    _check_geometry(plan, scene, T_E_C)
+    _check_geometry(plan, scene, plan.T_E_S0 @ T_S0_C_m)
     T_Bbase_S0, *T_B_C = _offsets(rng, 1 + len(plan.cameras))
     T_W_S0 = T_W_E @ plan.T_E_S0
     gaps = [int(rng.integers(1, 4)) for _ in plan.cameras]
