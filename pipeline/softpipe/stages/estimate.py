@@ -25,7 +25,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, cast
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -59,6 +59,10 @@ class EstimateParams(BaseModel):
         "this many frames after its first frame",
     )
     projection_method: Literal["batched", "scipy"] = "batched"
+    isolate_backend: bool = Field(
+        True, description="run each camera's SLAM in a child process so a native crash fails only that trial"
+    )
+    crash_retries: int = Field(1, ge=0, le=5, description="new attempts after a backend crash")
     backbone_samples: int = Field(20, ge=2, le=200, description="backbone points per segment")
     orbslam3: dict[str, Any] = Field(default_factory=dict, description="ORB-SLAM3 backend parameters")
     colmap: dict[str, Any] = Field(default_factory=dict, description="COLMAP backend parameters")
@@ -110,6 +114,72 @@ def _backend_params(params: EstimateParams, camera: str, t_camera_ns: NDArray[np
     return dict(getattr(params, params.backend))
 
 
+def _track_in_child(backend: str, video: str, intrinsics: Any, backend_params: dict[str, Any]) -> Any:
+    """Run one camera's SLAM; the body of the child process (module level so it pickles)."""
+    from softpipe.slam import get_backend
+
+    return get_backend(backend).run(_frames(Path(video)), intrinsics, backend_params)
+
+
+def _run_backend(
+    backend: str, video: Path, intrinsics: Any, backend_params: dict[str, Any], isolate: bool, retries: int
+) -> Any:
+    """One camera's CameraTrack from ``backend``.
+
+    ORB-SLAM3 and COLMAP are native libraries that can abort the whole process (a segmentation
+    fault in ORB-SLAM3's trajectory export has been seen), so by default each camera runs in a
+    child process: a crash becomes a SlamError for this trial (after ``retries`` new attempts)
+    instead of killing the pipeline and every other trial.
+    """
+    if not isolate or backend == "replay":
+        return _track_in_child(backend, str(video), intrinsics, backend_params)
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    ctx = multiprocessing.get_context("spawn")
+    crashes = 0
+    while True:
+        with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+            future = pool.submit(_track_in_child, backend, str(video), intrinsics, backend_params)
+            try:
+                return future.result()
+            except BrokenProcessPool:
+                crashes += 1
+                if crashes > retries:
+                    raise SlamError(
+                        f"backend {backend!r} crashed (the native library ended its process) {crashes} "
+                        f"time(s) on {video.name}; rerun the trial, or try another backend"
+                    ) from None
+
+
+def _proximal_q(
+    robot: Any,
+    camera_index: int,
+    s0_poses: dict[str, tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]],
+    frames: NDArray[np.int64],
+    lambda_R: float,
+) -> FloatArray | None:
+    """q (N, i, 3) of the segments proximal to camera ``camera_index``'s segment i, fitted to
+    the proximal cameras' S0 poses at the same frames (None for a camera on the first segment)."""
+    from softpipe.kinematics import Robot
+    from softpipe.projection import project
+
+    seg = robot.cameras[camera_index].segment
+    if seg == 0:
+        return None
+    prox = [k for k, c in enumerate(robot.cameras) if c.segment < seg]
+    T = np.full((len(frames), len(prox), 4, 4), np.nan)
+    for j, k in enumerate(prox):
+        f_k, _, T_k = s0_poses[robot.cameras[k].name]
+        pos = {int(f): r for r, f in enumerate(f_k)}
+        rows = [pos.get(int(f), -1) for f in frames]
+        have = np.array([r >= 0 for r in rows])
+        T[have, j] = T_k[[r for r in rows if r >= 0]]
+    sub = Robot(segments=tuple(robot.segments[:seg]), cameras=tuple(robot.cameras[k] for k in prox))
+    return project(T, sub, lambda_R=lambda_R).q
+
+
 def _frames(video: Path) -> Iterator[tuple[int, np.ndarray]]:
     from softpipe.sources.video import iter_frames
 
@@ -132,7 +202,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     """Estimate SLAM poses, scale and PCC shape for one ingested trial; see the module doc."""
     from softpipe import kinematics
     from softpipe.projection import project
-    from softpipe.slam import align, get_backend
+    from softpipe.slam import align
     from softpipe.sources.intrinsics import fit_to_video, read_intrinsics
     from softpipe.sources.trial import load_trial, to_robot
     from softpipe.sources.video import index_video
@@ -150,7 +220,10 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     s0_poses: dict[str, tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]] = {}
     timings: dict[str, float] = {}
 
-    for ci, cam in enumerate(spec.cameras):
+    # Base to tip (Algorithm 1 order): a distal camera's kinematic scale needs the proximal fit.
+    order = sorted(range(len(spec.cameras)), key=lambda k: robot.cameras[k].segment)
+    for ci in order:
+        cam = spec.cameras[ci]
         t_cam = time.perf_counter()
         files = trial.files(cam.name)
         fdf = frames_df[frames_df["camera"] == cam.name].sort_values("frame")
@@ -160,11 +233,13 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         intr, note = fit_to_video(read_intrinsics(files.intrinsics), vindex.width, vindex.height)
         if note:
             warnings.append(f"camera {cam.name}: {note}")
-        backend = get_backend(params.backend)
-        track = backend.run(
-            _frames(files.video),
-            cast(Any, intr),
+        track = _run_backend(
+            params.backend,
+            files.video,
+            intr,
             _backend_params(params, cam.name, fdf["t_camera_ns"].to_numpy()),
+            isolate=params.isolate_backend,
+            retries=params.crash_retries,
         )
         if len(track) != len(fdf) or not np.array_equal(track.frame, fdf["frame"].to_numpy()):
             raise SlamError(
@@ -221,7 +296,10 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             )
             source = "calibration"
         else:
-            scale, diag = align.scale_from_kinematics(T_slam, robot, ci, tie)
+            q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), params.lambda_R)
+            scale, diag = align.scale_from_kinematics(
+                T_slam, robot, ci, tie, q_proximal=q_prox, lambda_R=params.lambda_R
+            )
             source = "kinematics"
         T_S0_C0 = align.initial_camera_pose(robot, ci)
         T_S0 = align.slam_to_s0(T_slam, T_S0_C0, scale, tie)
