@@ -359,3 +359,54 @@ def test_cli_ingest(tmp_path: Path) -> None:
     res = cli(str(root), "--out", str(tmp_path / "out2"), "--params", str(tmp_path / "bad.yaml"))
     assert res.returncode == 1 and res.stderr.startswith("softpipe: error: ") and "max_gap" in res.stderr
     assert not (tmp_path / "out2").exists()
+
+
+# ----------------------------------------------------------------------------- simulated trial
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Any]:
+    """The simulator's demo trial, made small (320x240, 73 frames) to keep the test quick."""
+    import dataclasses
+
+    presets = pytest.importorskip("softpipe.sim.presets")
+    camera = pytest.importorskip("softpipe.sim.camera")
+    simulate = pytest.importorskip("softpipe.stages.simulate")
+    plan = presets.study_plans("demo", 0)[0]
+    plan = dataclasses.replace(
+        plan,
+        camera=camera.PinholeCamera.pi_camera_v2(320, 240),
+        write_bag=False,
+        motion=dataclasses.replace(plan.motion, n_t=60, calib_frames=15),
+    )
+    root = simulate.write_trial(plan, tmp_path_factory.mktemp("sim"))
+    out = root.parent / "interim"
+    return root, out, run_ingest(root, IngestParams(), out)
+
+
+def test_simulated_trial_offset_within_5ms(simulated: tuple[Path, Path, Any]) -> None:
+    root, _, res = simulated
+    truth = json.loads((root / "truth" / "truth.json").read_text())
+    assert res.sync_source == "auto"
+    assert abs(res.offset_s - truth["clock"]["offset_s"]) <= 0.005, (res.offset_s, truth["clock"]["offset_s"])
+    assert res.confidence >= 0.1
+
+
+def test_simulated_groundtruth_matches_truth(simulated: tuple[Path, Path, Any]) -> None:
+    import pandas as pd
+
+    root, out, _ = simulated
+    gt, _ = tables.read_table(out / "groundtruth.parquet", tables.GROUNDTRUTH)
+    ref = pd.read_parquet(root / "truth" / "camera_poses.parquet")
+    m = gt.merge(ref, on=["camera", "frame"], suffixes=("", "_true"))
+    assert len(m) == len(ref) == len(gt)
+    ok = m["valid"].to_numpy()
+    assert ok.mean() > 0.9  # a short occlusion gap may remove a few frames
+    cols = ["tx", "ty", "tz", "qw", "qx", "qy", "qz"]
+    est = transform_from_pose7(m.loc[ok, cols].to_numpy())
+    tru = transform_from_pose7(m.loc[ok, [c + "_true" for c in cols]].to_numpy())
+    d_t = np.linalg.norm(est[:, :3, 3] - tru[:, :3, 3], axis=1)
+    d_R = Rotation.from_matrix(np.einsum("nji,njk->nik", est[:, :3, :3], tru[:, :3, :3])).magnitude()
+    # The simulated mocap has 0.15 mm / 0.08 deg noise per sample; the rest is the offset error.
+    assert np.median(d_t) < 5e-4 and d_t.max() < 2e-3, (np.median(d_t), d_t.max())
+    assert np.median(d_R) < 4e-3 and d_R.max() < 1e-2, (np.median(d_R), d_R.max())

@@ -174,3 +174,31 @@ def test_visual_rate_bad_inputs() -> None:
         rotation_rate_from_frames(frames, t, K, [0.1, 0.2])
     with pytest.raises(ArgumentError, match="t_camera_ns: expected strictly increasing"):
         rotation_rate_from_frames(frames, t[::-1], K, [])
+
+
+def test_rate_over_longer_step_known_answer() -> None:
+    t = (np.arange(20) * 1e9 / 120).astype(np.int64)
+    R = Rotation.from_rotvec(np.outer((t * 1e-9) ** 2, [1.0, 0, 0])).as_matrix()  # angle = t^2
+    tm, rate = rotation_rate_from_poses(t, R, step=4)
+    assert tm.size == 16 and tm[0] == t[2]
+    ts = t * 1e-9
+    np.testing.assert_allclose(rate, (ts[4:] ** 2 - ts[:-4] ** 2) / (ts[4:] - ts[:-4]), rtol=1e-9)
+    with pytest.raises(ArgumentError, match="step: expected an integer >= 1"):
+        rotation_rate_from_poses(t, R, step=0)
+
+
+def test_chained_rate_composes_pair_rotations() -> None:
+    from softpipe.visual_rate import chained_rate
+
+    t = (np.arange(8) * 1e9 / 30).astype(np.int64)
+    # pairs alternate 0.01 rad about z and 0.02 rad about z: over 2 pairs always 0.03 rad
+    pairs = Rotation.from_rotvec([[0, 0, 0.01 if i % 2 == 0 else 0.02] for i in range(7)]).as_matrix()
+    pairs[5] = np.nan
+    tm, rate = chained_rate(t, pairs, baseline=2)
+    assert tm.tolist() == (t[:6] + (t[2:] - t[:6]) // 2).tolist()
+    np.testing.assert_allclose(rate[:4], 0.03 * 15, rtol=1e-9)
+    assert np.isnan(rate[4:]).all()
+    with pytest.raises(ArgumentError, match=r"pair_R: expected shape \(7, 3, 3\)"):
+        chained_rate(t, pairs[:3], 2)
+    with pytest.raises(ArgumentError, match="baseline: expected an integer >= 1"):
+        chained_rate(t, pairs, 0)

@@ -49,28 +49,34 @@ class SyncResult:
     overlap_s: float = 0.0
 
 
-def rotation_rate_from_poses(t_ns: ArrayLike, R: ArrayLike) -> tuple[IntArray, FloatArray]:
-    """Rotation-rate magnitude between consecutive orientations.
+def rotation_rate_from_poses(t_ns: ArrayLike, R: ArrayLike, step: int = 1) -> tuple[IntArray, FloatArray]:
+    """Rotation-rate magnitude between orientations ``step`` samples apart.
 
     Args:
         t_ns: (N,) int64 sample times, ns, strictly increasing.
         R: (N, 3, 3) rotation matrices (any fixed reference frame); NaN rows mark invalid samples.
+        step: samples between the two ends of each interval (>= 1). A longer interval averages the
+            rate over more time, and divides the orientation noise by a longer time: use the same
+            span as the camera's rate (see :func:`softpipe.visual_rate.rotation_rate_from_frames`).
 
     Returns:
-        ``(t_mid_ns (N-1,), rate_rad_s (N-1,))``: the angle of ``R_i^T R_{i+1}`` over the interval,
-        at the interval's midpoint; NaN where either end is invalid.
+        ``(t_mid_ns (N-step,), rate_rad_s (N-step,))``: the angle of ``R_i^T R_{i+step}`` over the
+        interval's duration, at the interval's midpoint; NaN where either end is invalid.
     """
     t = as_time_ns("t_ns", t_ns)
     Rm = np.asarray(R, dtype=np.float64)
     if Rm.shape != (t.size, 3, 3):
         raise ArgumentError(f"R: expected shape ({t.size}, 3, 3) to match t_ns, found {Rm.shape}")
-    dt = np.diff(t)
-    if np.any(dt <= 0):
+    if not isinstance(step, int | np.integer) or step < 1:
+        raise ArgumentError(f"step: expected an integer >= 1, found {step!r}")
+    if np.any(np.diff(t) <= 0):
         raise ArgumentError("t_ns: expected strictly increasing times")
-    rel = np.einsum("nji,njk->nik", Rm[:-1], Rm[1:])
+    if t.size <= step:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    dt = t[step:] - t[:-step]
+    rel = np.einsum("nji,njk->nik", Rm[:-step], Rm[step:])
     rate = rotation_angle(rel) / (dt * 1e-9)
-    t_mid = t[:-1] + dt // 2
-    return t_mid, rate
+    return t[:-step] + dt // 2, rate
 
 
 def _to_grid(t_ns: IntArray, x: FloatArray, t0_ns: int, n: int, dt_s: float, max_gap_s: float) -> FloatArray:
@@ -149,6 +155,7 @@ def estimate_offset(
     *,
     center_s: float = 0.0,
     grid_s: float = 0.002,
+    ref_window_s: float | None = None,
     min_overlap: float = 0.5,
     min_rate_std_rad_s: float = 0.05,
     min_peak_correlation: float = 0.5,
@@ -164,6 +171,8 @@ def estimate_offset(
             at which the signals overlap enough.
         center_s: centre of the search window, s.
         grid_s: step of the common resampling grid, s (the peak is refined between steps).
+        ref_window_s: the time span each reference rate already averages over, s (None: one reference
+            sample interval). The reference is box-averaged over the rest of a camera frame interval.
         min_overlap: least overlap at a candidate offset, as a fraction of the shorter signal's
             valid duration; short overlaps give spurious high correlations.
         min_rate_std_rad_s: refuse when either signal varies less than this (too little rotation).
@@ -210,7 +219,8 @@ def estimate_offset(
     gc = _to_grid(tc, xc, int(tc[0]), nc, grid, 2.5 * dt_cam)
     gr = _to_grid(tr, xr, int(tr[0]), nr, grid, 2.5 * dt_ref)
     # The camera's rate averages over one frame interval; average the reference over the same span.
-    width = round(max(dt_cam - dt_ref, 0.0) / grid) | 1
+    ref_span = dt_ref if ref_window_s is None else ref_window_s
+    width = round(max(dt_cam - ref_span, 0.0) / grid) | 1
     gr = _box_smooth(gr, width)
 
     shifts, r, count = _masked_ncc(gc, gr)
@@ -231,24 +241,27 @@ def estimate_offset(
     i = int(np.argmax(r_k))
     peak = float(r_k[i])
 
-    # Continuous refinement: correlation of the camera grid with the reference read at any lag.
-    t_grid_c = tc[0] * 1e-9 + np.arange(nc) * grid
+    # Continuous refinement on the camera's own samples (not its grid copy): the reference, smooth on
+    # its fine grid, is read at t_cam + lag. Correlating two resampled grids instead would favour lags
+    # on grid points (interpolation changes the noise at fractional shifts).
     t_grid_r = tr[0] * 1e-9 + np.arange(nr) * grid
     ok_r = np.isfinite(gr)
+    ok_c = np.isfinite(xc)
+    t_c_s = (tc[ok_c] - tc[0]) * 1e-9  # relative seconds keep precision on epoch clocks
+    x_c = xc[ok_c]
+    t_r_rel = t_grid_r[ok_r] - tc[0] * 1e-9
+    g_r = gr[ok_r]
 
     def neg_corr(lag: float) -> float:
-        q = t_grid_c + lag
-        y = np.interp(q, t_grid_r[ok_r], gr[ok_r], left=np.nan, right=np.nan)
-        return -_pearson(gc, y)
+        y = np.interp(t_c_s + lag, t_r_rel, g_r, left=np.nan, right=np.nan)
+        return -_pearson(x_c, y)
 
-    lo, hi = lags_k[max(i - 1, 0)], lags_k[min(i + 1, lags_k.size - 1)]
+    lo, hi = lags_k[max(i - 2, 0)], lags_k[min(i + 2, lags_k.size - 1)]
+    offset, peak_ref = float(lags_k[i]), -neg_corr(float(lags_k[i]))
     if hi > lo:
         res = minimize_scalar(neg_corr, bounds=(lo, hi), method="bounded", options={"xatol": 1e-5})
-        offset, peak_ref = float(res.x), -float(res.fun)
-        if peak_ref < peak:  # never worse than the grid peak
-            offset, peak_ref = float(lags_k[i]), peak
-    else:
-        offset, peak_ref = float(lags_k[i]), peak
+        if -float(res.fun) >= peak_ref:
+            offset, peak_ref = float(res.x), -float(res.fun)
 
     # Second peak: the highest local maximum outside the main lobe (where r stays above half the peak).
     left = i

@@ -71,9 +71,9 @@ def _bearings(pts: FloatArray, K: FloatArray, dist: FloatArray) -> FloatArray:
     return out
 
 
-def rotation_rate_from_frames(
+def pair_rotations_from_frames(
     frames: Iterable[NDArray[np.uint8]],
-    t_camera_ns: ArrayLike,
+    n_frames: int,
     K: ArrayLike,
     dist: ArrayLike,
     *,
@@ -81,25 +81,23 @@ def rotation_rate_from_frames(
     max_corners: int = 300,
     ransac_thresh_px: float = 1.5,
     min_inliers: int = 15,
-) -> tuple[IntArray, FloatArray]:
-    """Rotation-rate magnitude of the camera between consecutive frames.
+) -> FloatArray:
+    """Rotation between each pair of consecutive frames, from image motion.
 
     Args:
-        frames: N grayscale uint8 images (H, W), in order, all of the size K belongs to.
-        t_camera_ns: (N,) int64 frame times on the camera clock, ns, strictly increasing.
+        frames: ``n_frames`` grayscale uint8 images (H, W), in order, all of the size K belongs to.
+        n_frames: how many frames ``frames`` must yield.
         K: (3, 3) camera matrix for the frames' size, px.
-        dist: OpenCV distortion coefficients (4, 5, 8, ... values) or empty.
+        dist: OpenCV distortion coefficients (4, 5, 8, 12 or 14 values) or empty.
         max_width: frames wider than this are downscaled to it first (K scaled alike).
         max_corners: corners tracked per frame pair.
         ransac_thresh_px: inlier threshold of the rotation fit, px at the downscaled size.
         min_inliers: pairs with fewer inliers get NaN (textureless view, blur, occlusion).
 
     Returns:
-        ``(t_mid_ns (N-1,), rate_rad_s (N-1,))`` on the camera clock; NaN where a pair failed.
+        (n_frames - 1, 3, 3) rotations ``R_{C(i+1) C(i)}`` (bearings of frame i to frame i+1); NaN
+        where a pair failed.
     """
-    t = as_time_ns("t_camera_ns", t_camera_ns)
-    if t.size > 1 and np.any(np.diff(t) <= 0):
-        raise ArgumentError("t_camera_ns: expected strictly increasing frame times")
     K0 = np.asarray(K, dtype=np.float64)
     if K0.shape != (3, 3) or not np.all(np.isfinite(K0)) or K0[0, 0] <= 0 or K0[1, 1] <= 0:
         raise ArgumentError(
@@ -109,9 +107,8 @@ def rotation_rate_from_frames(
     if D.size not in (0, 4, 5, 8, 12, 14):
         raise ArgumentError(f"dist: expected 0, 4, 5, 8, 12 or 14 OpenCV coefficients, found {D.size}")
 
-    rates: list[float] = []
+    rots: list[FloatArray] = []
     prev: NDArray[np.uint8] | None = None
-    Ks = K0
     count = 0
     for i, frame in enumerate(frames):
         img: NDArray[np.uint8] = np.asarray(frame)
@@ -130,17 +127,86 @@ def rotation_rate_from_frames(
                 raise ArgumentError(
                     f"frames[{i}]: size {img.shape} differs from the previous frame's {prev.shape}"
                 )
-            rates.append(_pair_angle(prev, img, Ks, D, max_corners, ransac_thresh_px, min_inliers))
+            rots.append(_pair_rotation(prev, img, Ks, D, max_corners, ransac_thresh_px, min_inliers))
         prev = img
         count += 1
-    if count != t.size:
-        raise ArgumentError(f"frames: found {count} frames, expected {t.size} to match t_camera_ns")
-    dt = np.diff(t)
-    rate = np.asarray(rates, dtype=np.float64) / (dt * 1e-9)
-    return t[:-1] + dt // 2, rate
+    if count != n_frames:
+        raise ArgumentError(f"frames: found {count} frames, expected {n_frames} to match t_camera_ns")
+    return np.asarray(rots, dtype=np.float64).reshape(-1, 3, 3)
 
 
-def _pair_angle(
+def chained_rate(t_camera_ns: ArrayLike, pair_R: ArrayLike, baseline: int = 1) -> tuple[IntArray, FloatArray]:
+    """Rotation-rate magnitude over ``baseline`` frame intervals from consecutive pair rotations.
+
+    The rotation from frame i to frame i+baseline is the product of the pair rotations in between;
+    its angle over the span's duration is the mean rate there. A longer baseline averages more
+    (less noise, as on the motion-capture side, see :func:`softpipe.timesync.rotation_rate_from_poses`).
+
+    Args:
+        t_camera_ns: (N,) int64 frame times, ns, strictly increasing.
+        pair_R: (N-1, 3, 3) from :func:`pair_rotations_from_frames` (NaN for failed pairs).
+        baseline: frame intervals per rate sample (>= 1).
+
+    Returns:
+        ``(t_mid_ns (N-baseline,), rate_rad_s (N-baseline,))``; NaN where any pair in the span failed.
+    """
+    t = as_time_ns("t_camera_ns", t_camera_ns)
+    R = np.asarray(pair_R, dtype=np.float64)
+    if R.shape != (max(t.size - 1, 0), 3, 3):
+        raise ArgumentError(
+            f"pair_R: expected shape ({t.size - 1}, 3, 3) to match t_camera_ns, found {R.shape}"
+        )
+    if t.size > 1 and np.any(np.diff(t) <= 0):
+        raise ArgumentError("t_camera_ns: expected strictly increasing frame times")
+    if not isinstance(baseline, int | np.integer) or baseline < 1:
+        raise ArgumentError(f"baseline: expected an integer >= 1, found {baseline!r}")
+    n = t.size - baseline
+    if n <= 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    M = R[:n].copy()
+    for j in range(1, baseline):
+        M = R[j : j + n] @ M  # NaN anywhere in the span propagates
+    dt = t[baseline:] - t[:n]
+    return t[:n] + dt // 2, rotation_angle(M) / (dt * 1e-9)
+
+
+def rotation_rate_from_frames(
+    frames: Iterable[NDArray[np.uint8]],
+    t_camera_ns: ArrayLike,
+    K: ArrayLike,
+    dist: ArrayLike,
+    *,
+    baseline: int = 1,
+    max_width: int = 480,
+    max_corners: int = 300,
+    ransac_thresh_px: float = 1.5,
+    min_inliers: int = 15,
+) -> tuple[IntArray, FloatArray]:
+    """Rotation-rate magnitude of the camera from image motion, over ``baseline`` frame intervals.
+
+    Args: as :func:`pair_rotations_from_frames`, with ``t_camera_ns`` (N,) int64 frame times on the
+    camera clock (ns, strictly increasing) and ``baseline`` as in :func:`chained_rate`.
+
+    Returns:
+        ``(t_mid_ns (N-baseline,), rate_rad_s (N-baseline,))`` on the camera clock; NaN where a pair failed.
+    """
+    t = as_time_ns("t_camera_ns", t_camera_ns)
+    if t.size > 1 and np.any(np.diff(t) <= 0):
+        raise ArgumentError("t_camera_ns: expected strictly increasing frame times")
+    R = pair_rotations_from_frames(
+        frames,
+        t.size,
+        K,
+        dist,
+        max_width=max_width,
+        max_corners=max_corners,
+        ransac_thresh_px=ransac_thresh_px,
+        min_inliers=min_inliers,
+    )
+    return chained_rate(t, R, baseline)
+
+
+def _pair_rotation(
     a: NDArray[np.uint8],
     b: NDArray[np.uint8],
     K: FloatArray,
@@ -148,10 +214,11 @@ def _pair_angle(
     max_corners: int,
     thresh_px: float,
     min_inliers: int,
-) -> float:
+) -> FloatArray:
+    failed = np.full((3, 3), np.nan)
     p0 = cv2.goodFeaturesToTrack(a, maxCorners=max_corners, qualityLevel=0.01, minDistance=7, blockSize=7)
     if p0 is None or len(p0) < min_inliers:
-        return float("nan")
+        return failed
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     p1, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, None, winSize=(21, 21), maxLevel=3, criteria=crit)
     p0b, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, None, winSize=(21, 21), maxLevel=3, criteria=crit)
@@ -159,14 +226,14 @@ def _pair_angle(
     fb = np.linalg.norm((p0 - p0b).reshape(-1, 2), axis=1)
     good = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < 1.0)
     if good.sum() < min_inliers:
-        return float("nan")
+        return failed
     b1 = _bearings(p0.reshape(-1, 2)[good], K, D)
     b2 = _bearings(p1.reshape(-1, 2)[good], K, D)
     thresh = thresh_px / float(0.5 * (K[0, 0] + K[1, 1]))
     R, inl = rotation_between(b1, b2, thresh)
     if inl.sum() < min_inliers:
-        return float("nan")
-    return float(rotation_angle(R))
+        return failed
+    return R
 
 
-__all__ = ["rotation_between", "rotation_rate_from_frames"]
+__all__ = ["chained_rate", "pair_rotations_from_frames", "rotation_between", "rotation_rate_from_frames"]

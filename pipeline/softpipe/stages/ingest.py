@@ -76,8 +76,11 @@ class IngestParams(BaseModel):
     sync_min_correlation: float = Field(
         default=0.5, ge=-1, le=1, description="refuse a peak correlation below this"
     )
+    sync_baseline_frames: int = Field(
+        default=2, ge=1, le=30, description="rates compared over this many camera frame intervals"
+    )
     sync_max_width: int = Field(
-        default=320, ge=64, description="frames are downscaled to this width for image motion, px"
+        default=480, ge=64, description="frames are downscaled to this width for image motion, px"
     )
     sync_max_frames: int | None = Field(
         default=None,
@@ -207,11 +210,16 @@ def _longest_gap_s(body: BodyTrack) -> float:
     return float(np.diff(t).max()) * 1e-9 if t.size > 1 else float("nan")
 
 
-def _body_rate(body: BodyTrack) -> tuple[NDArray[np.int64], FloatArray]:
+def _body_rate(body: BodyTrack, span_ns: float) -> tuple[NDArray[np.int64], FloatArray, float]:
+    """The body's rotation rate over intervals as long as the camera's (``span_ns``); returns the
+    times, the rates and the interval actually used, s."""
     R = np.full((len(body), 3, 3), np.nan)
     ok = body.valid
     R[ok] = Rotation.from_quat(body.pose[ok][:, [4, 5, 6, 3]]).as_matrix()
-    return rotation_rate_from_poses(body.t_ns, R)
+    dt = float(np.median(np.diff(body.t_ns))) if len(body) > 1 else span_ns
+    step = max(1, round(span_ns / dt))
+    t_mid, rate = rotation_rate_from_poses(body.t_ns, R, step=step)
+    return t_mid, rate, step * dt * 1e-9
 
 
 def _frames(path: Path, limit: int | None) -> Iterator[NDArray[np.uint8]]:
@@ -235,12 +243,16 @@ def _auto_sync(
 ) -> tuple[SyncResult, str, dict[str, Any]]:
     from softpipe.visual_rate import rotation_rate_from_frames
 
+    k = params.sync_baseline_frames
+
     results: dict[str, SyncResult] = {}
     per_camera: dict[str, Any] = {}
     errors: list[str] = []
     for cam in cams:
         body = _body(trial, data, "groundtruth.bodies", trial.spec.body_of(cam.name).rigid_body)
-        t_ref, rate_ref = _body_rate(body)
+        # Both sides measure the mean rate over the same span (k camera frame intervals): equal
+        # filters keep the correlation peak unbiased, and the longer span divides the mocap noise.
+        t_ref, rate_ref, span_s = _body_rate(body, k * float(cam.index.frame_period_ns))
         n = (
             cam.index.n_frames
             if params.sync_max_frames is None
@@ -251,6 +263,7 @@ def _auto_sync(
             cam.index.t_camera_ns[:n],
             cam.K,
             cam.dist,
+            baseline=k,
             max_width=params.sync_max_width,
         )
         failed = float(np.mean(~np.isfinite(rate_cam))) if rate_cam.size else 1.0
@@ -267,6 +280,7 @@ def _auto_sync(
                 min_overlap=params.sync_min_overlap,
                 min_peak_correlation=params.sync_min_correlation,
                 min_confidence=params.sync_min_confidence,
+                ref_window_s=span_s,
             )
         except SyncError as err:
             errors.append(f"camera {cam.name}: {err}")
