@@ -196,7 +196,7 @@ def test_chained_rate_composes_pair_rotations() -> None:
     pairs[5] = np.nan
     tm, rate = chained_rate(t, pairs, baseline=2)
     assert tm.tolist() == (t[:6] + (t[2:] - t[:6]) // 2).tolist()
-    np.testing.assert_allclose(rate[:4], 0.03 * 15, rtol=1e-9)
+    np.testing.assert_allclose(rate[:4], 0.03 / ((t[2:6] - t[:4]) * 1e-9), rtol=1e-9)
     assert np.isnan(rate[4:]).all()
     with pytest.raises(ArgumentError, match=r"pair_R: expected shape \(7, 3, 3\)"):
         chained_rate(t, pairs[:3], 2)
