@@ -34,11 +34,15 @@ from softpipe.sim.motion import (
     start_poses,
     trajectory,
 )
+from softpipe.sim.render import RenderOptions
 
 FloatArray = NDArray[np.float64]
 
 STUDIES = ("paper-sim", "paper-lab", "demo", "multi-segment")
 GRAVITY_E = (0.0, 0.0, -9.81)
+# The paper's Blender renders have no motion blur (Blender's default); sensor noise, exposure
+# drift, vignetting and distortion stay on. The other presets keep every realism effect.
+PAPER_SIM_RENDER = RenderOptions(motion_blur=False)
 
 # E (z up) -> W (Motive, y up): x_W = x_E, y_W = z_E, z_W = -y_E, origin 1.2 m off in x_W/z_W.
 T_W_E = transform_from_rt(
@@ -81,6 +85,7 @@ class TrialPlan:
     deformation: str  # one of deform.MODELS
     T_E_S0: FloatArray
     rod: RodModel = field(default_factory=RodModel)
+    render: RenderOptions = field(default_factory=RenderOptions)
     dropped_frames: int = 2
     write_bag: bool = False
     crf: int = 20
@@ -181,6 +186,7 @@ def paper_sim(
                         motion,
                         "pcc",
                         poses[p],
+                        render=PAPER_SIM_RENDER,
                         tags=(("trajectory", tname), ("length", L0), ("start_pose", p)),
                     )
                 )

@@ -38,7 +38,7 @@ from softpipe.errors import SimulationError, SoftpipeError
 from softpipe.geometry import invert_transform, pose7_from_transform, transform_from_rt
 from softpipe.sim.deform import camera_poses_for
 from softpipe.sim.presets import GRAVITY_E, T_W_E, TrialPlan, study_plans
-from softpipe.sim.render import Renderer, RenderOptions
+from softpipe.sim.render import Renderer
 from softpipe.sim.scenes import Scene, cage_scene, room_scene
 from softpipe.sources.tables import Column, TableSchema, atomic_path, write_json, write_table
 
@@ -253,7 +253,7 @@ def write_trial(plan: TrialPlan, out_dir: Path | str) -> Path:
     with atomic_path(target) as tmp:
         tmp.mkdir(parents=True)
         for ci, cam in enumerate(plan.cameras):
-            renderer = Renderer(plan.camera, scene, RenderOptions(), seed=int(rng.integers(2**31)))
+            renderer = Renderer(plan.camera, scene, plan.render, seed=int(rng.integers(2**31)))
 
             def frames(ci: int = ci, renderer: Renderer = renderer) -> Iterator[NDArray[np.uint8]]:
                 for k, fid in enumerate(tl.frame_ids):
