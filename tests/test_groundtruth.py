@@ -31,7 +31,7 @@ def test_static_pose_recovers_truth_despite_outliers_and_gaps() -> None:
     pose[200:205, 3:] = Rotation.from_euler("x", 0.5).as_quat()[[3, 0, 1, 2]]  # flipped body
     valid[300:320] = False
     pose[300:320] = np.nan
-    T, stats = static_base_pose(t, pose, valid, t0_ns=int(t[300]), window_s=None)
+    T, stats = static_base_pose(t, pose, valid, t0_ns=int(t[0]), window_s=None)
     assert np.linalg.norm(T[:3, 3] - T_TRUE[:3, 3]) < 5e-5
     angle = Rotation.from_matrix(T[:3, :3].T @ T_TRUE[:3, :3]).magnitude()
     assert angle < 3e-4
@@ -44,21 +44,24 @@ def test_static_pose_recovers_truth_despite_outliers_and_gaps() -> None:
     assert stats.rotation_max_rad > 0.4
 
 
-def test_window_selects_samples_around_t0() -> None:
+def test_window_starts_at_t0() -> None:
     t, pose = jittered(600, 0, 0)
-    pose[:300, 0] += 0.1  # the base moved before t0; only the window after it counts
-    T, stats = static_base_pose(t, pose, np.ones(600, dtype=bool), t0_ns=int(t[450]), window_s=2.0)
+    pose[:300, 0] += 0.1  # the base moved before t0 (a calibration move); only samples from t0 count
+    T, stats = static_base_pose(t, pose, np.ones(600, dtype=bool), t0_ns=int(t[300]), window_s=2.0)
     np.testing.assert_allclose(T, T_TRUE, atol=1e-9)
-    assert stats.samples == 241  # +-1 s at 120 Hz
+    assert stats.samples == 241  # t0 .. t0 + 2 s at 120 Hz
+    assert stats.window_start_ns == t[300] and stats.window_end_ns == t[540]
+    _, stats = static_base_pose(t, pose, np.ones(600, dtype=bool), t0_ns=int(t[300]), window_s=None)
+    assert stats.samples == 300 and stats.translation_max_m == pytest.approx(0.0, abs=1e-12)
     assert stats.translation_rms_m == pytest.approx(0.0, abs=1e-12)
 
 
 def test_static_pose_errors() -> None:
     t, pose = jittered(50)
     valid = np.ones(50, dtype=bool)
-    with pytest.raises(ArgumentError, match=r"no valid sample within 0\.1 s around t0"):
+    with pytest.raises(ArgumentError, match=r"no valid sample within 0\.1 s after t0"):
         static_base_pose(t, pose, valid, t0_ns=10**10, window_s=0.1)
-    with pytest.raises(ArgumentError, match="no valid sample within the recording"):
+    with pytest.raises(ArgumentError, match="no valid sample within the recording after t0"):
         static_base_pose(t, pose, np.zeros(50, dtype=bool), t0_ns=0, window_s=None)
     with pytest.raises(ArgumentError, match=r"expected shapes \(50, 7\)"):
         static_base_pose(t, pose[:, :3], valid, t0_ns=0, window_s=None)

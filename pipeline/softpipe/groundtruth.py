@@ -65,8 +65,9 @@ def static_base_pose(
         pose: (N, 7) ``tx, ty, tz, qw, qx, qy, qz`` poses T_W_B (m, unit quaternions), NaN where invalid.
         valid: (N,) bool.
         t0_ns: the time the pose is wanted at (the trajectory's start), ns, same clock as ``t_ns``.
-        window_s: use the valid samples with ``|t - t0| <= window_s / 2``; None uses every valid sample
-            (the body is static over the whole recording).
+        window_s: use the valid samples with ``t0 <= t <= t0 + window_s``: S0 is the base as fixed for
+            the trajectory, which starts at t0 (before it, a calibration move may carry the base);
+            None uses every valid sample from t0 on.
         outlier_sigma: samples farther than this many robust standard deviations (MAD) from the
             median position or the first rotation estimate are left out.
 
@@ -87,16 +88,15 @@ def static_base_pose(
     if window_s is not None and not (np.isfinite(window_s) and window_s > 0):
         raise ArgumentError(f"window_s: expected a positive number of seconds or None, found {window_s}")
     ok = ok & np.all(np.isfinite(p), axis=1)
-    if window_s is None:
-        in_win = ok
-    else:
-        half = round(window_s * 0.5e9)
-        in_win = ok & (t >= t0_ns - half) & (t <= t0_ns + half)
+    in_win = ok & (t >= t0_ns)
+    if window_s is not None:
+        in_win &= t <= t0_ns + round(window_s * 1e9)
     if not np.any(in_win):
-        span = "the recording" if window_s is None else f"{window_s} s around t0 = {t0_ns * 1e-9:.3f} s"
+        span = "the recording after t0" if window_s is None else f"{window_s} s after t0"
+        span += f" = {t0_ns * 1e-9:.3f} s"
         raise ArgumentError(
             f"static_base_pose: no valid sample within {span} ({int(ok.sum())} valid samples in all); "
-            "expected the base body to be tracked around the trajectory start"
+            "expected the base body to be tracked at the trajectory start"
         )
     tw, pw = t[in_win], p[in_win]
     pos = pw[:, :3]

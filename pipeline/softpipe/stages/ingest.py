@@ -11,7 +11,7 @@ in the folder, e.g. a simulator's ``truth/``, is ignored):
    for ``auto``, the cross-correlation of each camera's rotation rate from image motion with its
    rigid body's rotation rate from mocap (:mod:`softpipe.timesync`); the most confident camera wins;
 5. fixes S0: the base rigid body's pose at t0 (the first frame after the first camera's
-   calibration move), estimated robustly from its samples around t0, composed with
+   calibration move), estimated robustly from its samples just after t0, composed with
    ``body_to_base``; or ``groundtruth.base.fixed`` as given;
 6. interpolates every camera body's pose at every frame time (SE(3), no extrapolation; frames
    outside the mocap span or inside a gap longer than ``max_gap_s`` are invalid) and writes
@@ -59,7 +59,7 @@ class IngestParams(BaseModel):
     base_window_s: float | None = Field(
         default=1.0,
         gt=0,
-        description="base pose from its samples within t0 ± window/2, s; null: the whole recording",
+        description="base pose from its samples in [t0, t0 + window], s; null: all samples from t0 on",
     )
     sync_max_offset_s: float | None = Field(
         default=None,
@@ -185,7 +185,8 @@ def _read_mocap(trial: Trial) -> MocapData:
     if path.is_dir() or path.suffix.lower() in (".bag", ".db3", ".mcap"):
         from softpipe.sources.rosbag import read_rosbag_poses
 
-        return read_rosbag_poses(path, sorted(set(names)))
+        # tf bodies are named "topic:child_frame"; the bag is asked for the topic.
+        return read_rosbag_poses(path, sorted({n.split(":", 1)[0] for n in names}))
     raise TrialError(
         f"{trial.yaml_path}: groundtruth.file: found {path.name!r}, expected a Motive .csv, a ROS1 .bag, "
         "or a ROS2 bag (folder, .db3 or .mcap)"
@@ -390,7 +391,7 @@ def run_ingest(trial_dir: Path | str, params: IngestParams | None, out_dir: Path
         }
         if stats.translation_max_m > 0.005 or stats.rotation_max_rad > 0.02:
             warnings.append(
-                f"base {base_spec.rigid_body!r} moved around t0 by up to "
+                f"base {base_spec.rigid_body!r} moved after t0 by up to "
                 f"{stats.translation_max_m * 1e3:.1f} mm / "
                 f"{np.degrees(stats.rotation_max_rad):.2f} deg (outliers left out of the estimate)"
             )
