@@ -376,7 +376,7 @@ def simulated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Any
     plan = dataclasses.replace(
         plan,
         camera=camera.PinholeCamera.pi_camera_v2(320, 240),
-        write_bag=False,
+        write_bag=True,
         motion=dataclasses.replace(plan.motion, n_t=60, calib_frames=15),
     )
     root = simulate.write_trial(plan, tmp_path_factory.mktemp("sim"))
@@ -410,3 +410,34 @@ def test_simulated_groundtruth_matches_truth(simulated: tuple[Path, Path, Any]) 
     # The simulated mocap has 0.15 mm / 0.08 deg noise per sample; the rest is the offset error.
     assert np.median(d_t) < 5e-4 and d_t.max() < 2e-3, (np.median(d_t), d_t.max())
     assert np.median(d_R) < 4e-3 and d_R.max() < 1e-2, (np.median(d_R), d_R.max())
+
+
+def test_ros2_bag_groundtruth_matches_motive_csv(simulated: tuple[Path, Path, Any], tmp_path: Path) -> None:
+    """The same take as a ROS2 bag (vrpn topics, Unix-epoch stamps): same ground truth as from the CSV."""
+    import yaml
+
+    root, out_csv, res = simulated
+    truth = json.loads((root / "truth" / "truth.json").read_text())
+    doc = yaml.safe_load((root / "trial.yaml").read_text())
+    for cam in doc["cameras"]:
+        for key in ("video", "timestamps", "intrinsics"):
+            cam[key] = str(root / cam[key])  # absolute paths are taken as they are
+    gt_doc = doc["groundtruth"]
+    gt_doc["file"] = str(root / "run")
+    gt_doc["base"]["rigid_body"] = "/vrpn_client_node/base/pose"
+    for body in gt_doc["bodies"]:
+        body["rigid_body"] = f"/vrpn_client_node/{body['rigid_body']}/pose"
+    # the bag's clock is the CSV's plus an epoch: the same offset, shifted
+    doc["sync"]["offset_s"] = res.offset_s + truth["clock"]["bag_epoch_ns"] * 1e-9
+    (tmp_path / "bag_trial").mkdir()
+    (tmp_path / "bag_trial" / "trial.yaml").write_text(yaml.safe_dump(doc))
+    run_ingest(tmp_path / "bag_trial", IngestParams(), tmp_path / "out")
+    info = json.loads((tmp_path / "out" / "ingest.json").read_text())
+    assert info["mocap"]["format"] == "ros2"
+    a, _ = tables.read_table(out_csv / "groundtruth.parquet", tables.GROUNDTRUTH)
+    b, _ = tables.read_table(tmp_path / "out" / "groundtruth.parquet", tables.GROUNDTRUTH)
+    ok = a["valid"].to_numpy() & b["valid"].to_numpy()
+    assert ok.mean() > 0.9
+    cols = ["tx", "ty", "tz", "qw", "qx", "qy", "qz"]
+    # the CSV rounds to 1e-6 mm and 1e-6 per quaternion component; the bag holds doubles
+    np.testing.assert_allclose(a.loc[ok, cols].to_numpy(), b.loc[ok, cols].to_numpy(), atol=2e-5)
