@@ -441,3 +441,59 @@ def test_ros2_bag_groundtruth_matches_motive_csv(simulated: tuple[Path, Path, An
     cols = ["tx", "ty", "tz", "qw", "qx", "qy", "qz"]
     # the CSV rounds to 1e-6 mm and 1e-6 per quaternion component; the bag holds doubles
     np.testing.assert_allclose(a.loc[ok, cols].to_numpy(), b.loc[ok, cols].to_numpy(), atol=2e-5)
+
+
+def test_real_motive_export_interpolated_at_frame_times(shared_data: Path, tmp_path: Path) -> None:
+    """A real Motive 1.22 export (60 Hz, Euler angles, cm): frames on and between its samples."""
+    from scipy.spatial.transform import Slerp
+
+    from softpipe.sources.motive import read_motive_csv
+
+    src = shared_data / "motive_csv" / "rigid-body-motion__optitrack_v1.22_euler_240to60hz.csv"
+    root = tmp_path / "real"
+    root.mkdir()
+    shutil.copy(src, root / "take.csv")
+    body = read_motive_csv(root / "take.csv").bodies["RigidBody 02"]
+    # 40 fps frames from 0.5 s: every 1.5 samples, so they fall alternately on and between samples
+    t_frames = body.t_ns[30] + np.arange(60) * 25_000_000
+    t_frames = (t_frames // 1000) * 1000  # the MP4 time base is 1 us
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 255, (48, 64), dtype=np.uint8)
+    write_video(root / "cam.mp4", [img] * t_frames.size, t_frames)
+    write_intrinsics(
+        root / "intrinsics.yaml",
+        Intrinsics(64, 48, [[50, 0, 32], [0, 50, 24], [0, 0, 1]], np.zeros(5), "radtan", "test"),
+    )
+    spec = TrialSpec(
+        schema_version=1,
+        robot=RobotSpec(segments=[SegmentSpec(name="s", length_m=0.2, delta_radius_m=0.02)]),
+        cameras=[CameraSpec(name="cam", segment="s", video="cam.mp4", intrinsics="intrinsics.yaml")],
+        groundtruth=GroundTruthSpec(
+            file="take.csv",
+            base=BaseSpec(rigid_body="RigidBody 01"),
+            bodies=[
+                BodySpec(camera="cam", rigid_body="RigidBody 02", body_to_camera=Mount.from_matrix(T_B_C))
+            ],
+        ),
+        sync=SyncSpec(offset_s=0.0),
+    )
+    (root / "trial.yaml").write_text(dump_trial_yaml(spec))
+    run_ingest(root, IngestParams(), tmp_path / "out")
+    gt, _ = tables.read_table(tmp_path / "out" / "groundtruth.parquet", tables.GROUNDTRUTH)
+    doc = json.loads((tmp_path / "out" / "ingest.json").read_text())
+    assert doc["mocap"]["length_unit"] == "cm" and doc["base"]["static"]["samples"] > 50
+    assert gt["valid"].all()
+    base_pose = doc["base"]["T_W_S0"]
+    T_W_S0 = transform_from_pose7([base_pose[k] for k in ("tx", "ty", "tz", "qw", "qx", "qy", "qz")])
+    # the expected body pose at each frame, computed from the two samples around it
+    T_W_B = transform_from_pose7(body.pose)
+    j = np.searchsorted(body.t_ns, t_frames, side="right") - 1
+    w = (t_frames - body.t_ns[j]) / (body.t_ns[j + 1] - body.t_ns[j])
+    expected = []
+    for jj, ww in zip(j, w, strict=True):
+        rot = Slerp([0.0, 1.0], Rotation.from_matrix(T_W_B[[jj, jj + 1], :3, :3]))([ww]).as_matrix()[0]
+        pos = (1 - ww) * T_W_B[jj, :3, 3] + ww * T_W_B[jj + 1, :3, 3]
+        expected.append(invert_transform(T_W_S0) @ transform_from_rt(rot, pos) @ T_B_C)
+    est = transform_from_pose7(gt[["tx", "ty", "tz", "qw", "qx", "qy", "qz"]].to_numpy())
+    np.testing.assert_allclose(est, np.array(expected), atol=1e-9)
+    assert np.sum(np.abs(w - 0.5) < 1e-3) == 30  # half of the frames lie halfway between samples
