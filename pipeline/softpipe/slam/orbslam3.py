@@ -23,14 +23,20 @@ What the backend does for one camera:
    the spread of tracked fractions and keeps the run with most ``ok`` frames in the kept map
    (ties: fewest map segments) -- a rule that never looks at ground truth.
 
-Why tracking was lost 10-50 frames after the robot started bending (docs/slam-backends.md has
-the measurements): not the settings or the vocabulary, but the feeding rate. ORB-SLAM3's monocular
-tracker only inserts a keyframe while local mapping is idle; fed as fast as it tracks (about 30
-frames/s on two shared cores), local mapping never is, so the map kept the two keyframes of its
-initialisation. The tip camera's rotation-dominated sweep then left that map and the tracked
-points ran out. Feeding frames at ``pace_fps`` (15/s by default, as ORB-SLAM3's own examples pace
-at the camera rate) lets keyframes in: one every 4-10 frames, and every frame stays tracked. More
-features (2000, FAST 12/5) made it worse here: the tracker got slower than the pace.
+Why tracking was lost 10-50 frames after the robot started bending, with a small self-trained
+vocabulary (docs/slam-backends.md has the measurements), and what fixes it:
+
+- The vocabulary's depth. ORB-SLAM3 computes each frame's bag of words with ``levelsup = 4``: it
+  groups features by their tree node four levels above the leaves and matches only inside a group
+  (tracking against the reference keyframe, triangulation of new points in local mapping,
+  relocalisation). A tree of L = 4 levels puts every feature in the root group, so each of those
+  searches compares all feature pairs: ambiguous matches (the ratio test across the whole image)
+  and a local-mapping thread so slow that few keyframes and new points reach the map. The tip
+  camera's rotation-dominated sweep then leaves the initial map behind. softpipe's default
+  vocabulary has L = 6 (k = 5: 25 groups of features).
+- The feeding rate. The monocular tracker only inserts a keyframe while local mapping is idle;
+  fed as fast as it tracks on two shared cores, local mapping rarely is. ``pace_fps`` (20/s by
+  default, as ORB-SLAM3's own example programs pace frames at the camera rate) leaves it time.
 """
 
 from __future__ import annotations
@@ -77,7 +83,7 @@ DEFAULTS: dict[str, Any] = {
     # Feed frames no faster than this many per second (0: as fast as the tracker goes). ORB-SLAM3's
     # monocular tracker refuses new keyframes while local mapping is busy; fed faster than local
     # mapping keeps up, the map stops growing and tracking dies once the view leaves it.
-    "pace_fps": 15.0,
+    "pace_fps": 20.0,
 }
 
 _STATE = {
@@ -173,12 +179,23 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
         raise VocabularyError(
             f"estimate.orbslam3.vocabulary: {voc} does not exist; expected a DBoW2 text file"
         )
+    # ORB-SLAM3 ends the whole process (exit) on a vocabulary it cannot load, so the header and
+    # the last byte are checked here first, where a readable error can still be raised.
     with voc.open("rb") as f:
         head = f.readline(64).split()
-    if len(head) != 4 or not all(h.isdigit() for h in head):
+        f.seek(-1, os.SEEK_END)
+        last = f.read(1)
+    ok = len(head) == 4 and all(h.isdigit() for h in head)
+    k, L, scoring, weighting = (int(h) for h in head) if ok else (-1, -1, -1, -1)
+    if not (ok and 2 <= k <= 20 and 1 <= L <= 10 and scoring <= 5 and weighting <= 3):
         raise VocabularyError(
             f"estimate.orbslam3.vocabulary: {voc} starts with {b' '.join(head)!r}; expected a DBoW2 text "
-            "header 'k L scoring weighting' (binary vocabularies are not supported)"
+            "header 'k L scoring weighting' with k 2..20, L 1..10, scoring 0..5, weighting 0..3"
+        )
+    if last == b"\n":
+        raise VocabularyError(
+            f"estimate.orbslam3.vocabulary: {voc} ends with a newline; expected none (ORB-SLAM3 reads an "
+            "empty last line as a node)"
         )
     p["vocabulary"] = voc
     return p

@@ -38,8 +38,13 @@ WEIGHTING_TF_IDF = 0
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".h264", ".264", ".webm")
 
-#: The default vocabulary shipped with softpipe (see docs/slam-backends.md for how it was chosen).
-DEFAULT_VOCABULARY = Path(__file__).resolve().parents[1] / "data" / "orb_vocab_k10_L4.txt"
+#: The default vocabulary shipped with softpipe: k = 5, L = 6, trained by :func:`build_default` on
+#: :func:`default_training_images` (docs/slam-backends.md: why this shape). ORB-SLAM3 matches
+#: features inside the tree's nodes 4 levels above the leaves (its direct index), so a vocabulary
+#: needs L >= 5 for that to narrow anything: with L = 4 every feature pair is compared and tracking
+#: of a bending tip camera fails.
+DEFAULT_SHAPE = (5, 6)
+DEFAULT_VOCABULARY = Path(__file__).resolve().parents[1] / "data" / "orb_vocab_k5_L6.txt"
 
 Progress = Callable[[str], None]
 
@@ -93,7 +98,7 @@ def orb_extractor(n_features: int = 1000) -> object:
     """
     import cv2
 
-    return cv2.ORB_create(
+    return cv2.ORB_create(  # type: ignore[attr-defined]
         nfeatures=n_features,
         scaleFactor=1.2,
         nlevels=8,
@@ -153,7 +158,7 @@ def iter_images(
                 with av.open(str(path)) as container:
                     for i, frame in enumerate(container.decode(video=0)):
                         if i % video_step == 0:
-                            yield f"{path}#{i}", frame.to_ndarray(format="gray")
+                            yield f"{path}#{i}", np.asarray(frame.to_ndarray(format="gray"), np.uint8)
             except av.FFmpegError as err:
                 raise VocabularyError(f"{path}: cannot be decoded as a video ({err})") from err
         elif not path.exists():
@@ -495,6 +500,14 @@ def default_training_images(
                 img, H, (640, 480), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
             )
             yield f"{name}#{v}", np.asarray(view, np.uint8)
+
+
+def build_default(out: Path | str, progress: Progress | None = None) -> Vocabulary:
+    """Rebuild the shipped vocabulary (:data:`DEFAULT_SHAPE`, seed 0) into ``out``."""
+    sets = descriptors_of(default_training_images(), progress=progress)
+    vocab = build_vocabulary(sets, *DEFAULT_SHAPE, seed=0, progress=progress)
+    write_text(vocab, out)
+    return vocab
 
 
 def stderr_progress(msg: str) -> None:

@@ -1,0 +1,277 @@
+"""ORB-SLAM3 backend: settings, vocabulary handling, tracking of a rendered bending-tip sequence.
+
+The sequence is rendered here (not with softpipe.sim) so that the test pins its own known
+answer: a pinhole camera inside a box room whose walls carry real photographs (scikit-image),
+moving like the tip camera of a 15 cm PCC segment (d = 10 mm): a sideways calibration move of
+L0/2, then the paper's trajectory Δx = L0 A sin(2π F k / n) bending the tip up to θ = 1.5 rad.
+Each wall is a plane, so every frame is an exact per-pixel projective mapping (cv2.remap).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from softpipe.kinematics import segment_transform
+
+ROOM_HALF = np.array([0.45, 0.40, 0.0])  # half extents x, y of the room, m
+ROOM_Z = (-0.40, 0.55)  # back and front wall, m (camera looks along +z at the start)
+PHOTOS = ("astronaut", "coffee", "immunohistochemistry", "rocket", "brick", "gravel")
+
+
+@dataclass(frozen=True, eq=False)
+class Intr:
+    """Minimal intrinsics object (width, height, K, dist) for the backends."""
+
+    width: int
+    height: int
+    K: NDArray[np.float64]
+    dist: NDArray[np.float64]
+
+
+def intrinsics(width: int = 640, height: int = 480, hfov_deg: float = 70.0) -> Intr:
+    f = width / 2 / np.tan(np.deg2rad(hfov_deg) / 2)
+    K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])
+    return Intr(width, height, K, np.zeros(5))
+
+
+@cache
+def _textures() -> tuple[NDArray[np.uint8], ...]:
+    from skimage import data
+
+    out = []
+    for name in PHOTOS:
+        img = np.asarray(getattr(data, name)())
+        if img.ndim == 3:
+            img = cv2.cvtColor(img[:, :, :3].astype(np.uint8), cv2.COLOR_RGB2GRAY)
+        out.append(np.ascontiguousarray(img.astype(np.uint8)))
+    return tuple(out)
+
+
+def render(T_W_C: NDArray[np.float64], intr: Intr) -> NDArray[np.uint8]:
+    """Grayscale view (H, W) from camera pose T_W_C inside the box room (convex: the first wall a
+    ray hits is the one it sees, so no depth sorting is needed)."""
+    h, w = intr.height, intr.width
+    rays = (_pixel_rays(intr) @ T_W_C[:3, :3].T.astype(np.float32)).reshape(h, w, 3)  # in W
+    o = T_W_C[:3, 3]
+    # Walls: (axis, coordinate, texture index, in-plane axes)
+    walls = [
+        (2, ROOM_Z[1], 0, (0, 1)), (2, ROOM_Z[0], 1, (0, 1)),
+        (0, ROOM_HALF[0], 2, (2, 1)), (0, -ROOM_HALF[0], 3, (2, 1)),
+        (1, ROOM_HALF[1], 4, (0, 2)), (1, -ROOM_HALF[1], 5, (0, 2)),
+    ]  # fmt: skip
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.stack([(c - o[ax]) / rays[..., ax] for ax, c, _, _ in walls])
+    t[~(t > 0)] = np.inf
+    which = np.argmin(t, axis=0)
+    t_hit = np.take_along_axis(t, which[None], 0)[0]
+    p = o.astype(np.float32) + rays * t_hit[..., None]
+    texel = 0.0012  # m per texture pixel
+    out = np.zeros((h, w), np.uint8)
+    tex = _textures()
+    for j, (_, _, ti, (a1, a2)) in enumerate(walls):
+        m = which == j
+        if not m.any():
+            continue
+        img = tex[ti]
+        th, tw = img.shape
+        # Mirror-tile the photograph over the wall (reflect border) so that every texel is real.
+        mx = (p[..., a1] / texel + tw / 2).astype(np.float32)
+        my = (p[..., a2] / texel + th / 2).astype(np.float32)
+        warped = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+        out[m] = warped[m]
+    return out
+
+
+@cache
+def _pixel_rays(intr: Intr) -> NDArray[np.float32]:
+    u, v = np.meshgrid(np.arange(intr.width, dtype=np.float64), np.arange(intr.height, dtype=np.float64))
+    pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], -1)
+    return (pix @ np.linalg.inv(intr.K).T).astype(np.float32)
+
+
+def bending_trajectory(
+    n_calib: int = 40, n_traj: int = 120, L0: float = 0.15, d: float = 0.01, A: float = 0.1, F: float = 0.5
+) -> NDArray[np.float64]:
+    """Camera poses T_W_C (n_calib + n_traj, 4, 4): a lateral move of L0/2 along x with the robot
+    straight, then Δx = L0 A sin(2π F k / n_traj) (θ up to A L0 / d rad). The base sits at
+    z = -L0 so the straight tip camera is at the room's origin; camera = segment tip frame."""
+    out = []
+    for k in range(n_calib):
+        T = np.eye(4)
+        T[0, 3] = L0 / 2 * k / max(n_calib - 1, 1)
+        T[2, 3] = 0.0
+        out.append(T)
+    base = np.eye(4)
+    base[0, 3], base[2, 3] = L0 / 2, -L0
+    for k in range(n_traj):
+        dx = L0 * A * np.sin(2 * np.pi * F * k / n_traj)
+        out.append(base @ segment_transform(np.array([dx, 0.0, 0.0]), L0, d))
+    return np.asarray(out)
+
+
+def sequence(poses: NDArray[np.float64], intr: Intr) -> list[tuple[int, NDArray[np.uint8]]]:
+    return [(i, render(T, intr)) for i, T in enumerate(poses)]
+
+
+def umeyama_sim3_rmse(est: NDArray[np.float64], ref: NDArray[np.float64]) -> tuple[float, float]:
+    """RMS position error after the best similarity est -> ref (points (n, 3)); returns (rmse, scale)."""
+    from softpipe.slam.orbslam3 import _umeyama
+
+    s, R, t = _umeyama(est, ref)
+    res = ref - (s * est @ R.T + t)
+    return float(np.sqrt(np.mean(np.sum(res**2, 1)))), s
+
+
+# ----------------------------------------------------------------------------- tests
+
+pyorbslam3 = pytest.importorskip("pyorbslam3")
+
+from softpipe.errors import ArgumentError, ConfigError  # noqa: E402
+from softpipe.slam import get_backend  # noqa: E402
+from softpipe.slam import orbslam3 as O  # noqa: E402
+from softpipe.slam.base import CameraTrack  # noqa: E402
+
+
+def test_settings_yaml_reads_back_in_opencv(tmp_path: Path) -> None:
+    K = np.array([[500.0, 0, 319.5], [0, 501.0, 239.5], [0, 0, 1]])
+    text = O.settings_yaml(640, 480, K, np.array([0.1, -0.2, 0.001, 0.002]), O.DEFAULTS)
+    f = tmp_path / "s.yaml"
+    f.write_text(text)
+    fs = cv2.FileStorage(str(f), cv2.FILE_STORAGE_READ)
+    assert fs.getNode("Camera.fx").isReal() and fs.getNode("Camera.fx").real() == 500.0
+    assert fs.getNode("Camera.k1").real() == 0.1 and fs.getNode("Camera.k3").isReal()
+    assert fs.getNode("Camera.k3").real() == 0.0  # a zero is still written as a real
+    assert fs.getNode("Camera.width").isInt() and int(fs.getNode("Camera.width").real()) == 640
+    assert int(fs.getNode("ORBextractor.nFeatures").real()) == O.DEFAULTS["n_features"]
+    fs.release()
+    with pytest.raises(ArgumentError, match="beyond k3"):
+        O.settings_yaml(640, 480, K, np.array([0, 0, 0, 0, 0, 0.1, 0, 0.0]), O.DEFAULTS)
+
+
+@pytest.mark.parametrize(
+    ("params", "error", "match"),
+    [
+        ({"bogus": 1}, ConfigError, r"unknown parameter\(s\) \['bogus'\]"),
+        ({"min_th_fast": 30}, ArgumentError, "expected min_th_fast <= ini_th_fast"),
+        ({"runs": 0}, ArgumentError, r"runs: found 0; expected an integer >= 1"),
+        ({"fps": 0}, ArgumentError, r"fps: found 0; expected > 0\.0"),
+    ],
+)
+def test_bad_params(params: dict[str, object], error: type[Exception], match: str) -> None:
+    with pytest.raises(error, match=match):
+        O.OrbSlam3Backend().run([], intrinsics(320, 240), params)
+
+
+def test_bad_frame_size() -> None:
+    frames = [(0, np.zeros((100, 100), np.uint8))]
+    with pytest.raises(ArgumentError, match="frame 0 is 100x100; the intrinsics are for 320x240"):
+        O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {})
+
+
+def _assemble(segment: list[int], start: int, **kw: object) -> CameraTrack:
+    n = len(segment)
+    states = ["ok" if s >= 0 else "lost" for s in segment]
+    poses = [np.eye(4) if s >= 0 else np.full((4, 4), np.nan) for s in segment]
+    p = {**O.DEFAULTS, "vocabulary": O.DEFAULT_VOCABULARY, "trajectory_start": start, "refine": False}
+    args: dict[str, object] = {
+        "t_exp": np.zeros(0),
+        "T_exp": np.zeros((0, 4, 4)),
+        "t_kf": np.zeros(0),
+        "events": [],
+        "timings": {"track_s": 1.0},
+        "log_tail": "",
+        "p": p,
+        "settings_text": "",
+    }
+    args.update(kw)
+    return O.OrbSlam3Backend()._assemble(  # type: ignore[arg-type]
+        np.arange(n), states, poses, [50] * n, np.asarray(segment), {}, **args
+    )
+
+
+def test_frames_of_other_maps_are_flagged_not_mixed() -> None:
+    # Map segment 0 (initialisation), a reset, segment 1 holds the trajectory start (frame 4).
+    tr = _assemble([0, 0, -1, 1, 1, 1, -1, 2], start=4)
+    assert tr.state.tolist() == ["other_map", "other_map", "lost", "ok", "ok", "ok", "lost", "other_map"]
+    assert np.isnan(tr.T_slam_C[[0, 1, 2, 6, 7]]).all() and np.isfinite(tr.T_slam_C[3:6]).all()
+    assert tr.map_id.tolist() == [0, 0, -1, 1, 1, 1, -1, 2]
+    assert tr.info["kept_segment"] == 1 and tr.info["map_segments"] == 3
+
+
+def test_refinement_uses_export_through_a_similarity() -> None:
+    from scipy.spatial.transform import Rotation
+
+    n = 6
+    truth = np.tile(np.eye(4), (n, 1, 1))
+    truth[:, :3, 3] = np.c_[np.arange(n) * 0.1, np.sin(np.arange(n)), np.zeros(n)]
+    # The export is the same trajectory in another world: rotated, shifted and scaled by 2.
+    S_R = Rotation.from_rotvec([0.1, 0.2, 0.3]).as_matrix()
+    T_exp = truth.copy()
+    T_exp[:, :3, :3] = S_R.T @ truth[:, :3, :3]
+    T_exp[:, :3, 3] = (S_R.T @ (truth[:, :3, 3] - [1, 2, 3]).T).T / 2
+    p = {**O.DEFAULTS, "vocabulary": O.DEFAULT_VOCABULARY, "trajectory_start": 0, "refine": True}
+    tr = O.OrbSlam3Backend()._assemble(
+        np.arange(n),
+        ["ok"] * n,
+        list(truth + 1e-3 * np.random.default_rng(0).standard_normal((n, 4, 4)) * 0),
+        [50] * n,
+        np.zeros(n, np.int64),
+        {},
+        np.arange(n) / 30.0,
+        T_exp,
+        np.array([0.0, 3 / 30]),
+        [],
+        {"track_s": 1.0},
+        "",
+        p,
+        "",
+    )
+    assert tr.info["refine"]["used"] and abs(tr.info["refine"]["sim3_scale"] - 2) < 1e-9
+    assert np.allclose(tr.T_slam_C, truth, atol=1e-9)
+    assert tr.keyframe is not None and tr.keyframe.tolist() == [True, False, False, True, False, False]
+
+
+def test_runs_keep_the_run_with_most_ok_frames(monkeypatch: pytest.MonkeyPatch) -> None:
+    tracks = iter([_assemble([0, -1, -1, -1], 0), _assemble([0, 0, 0, -1], 0), _assemble([0, 0, -1, -1], 0)])
+    monkeypatch.setattr(O.OrbSlam3Backend, "_run_once", lambda *a, **k: next(tracks))
+    frames = [(i, np.zeros((240, 320), np.uint8)) for i in range(4)]
+    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"runs": 3})
+    assert tr.info["runs"]["chosen"] == 1 and tr.state.tolist() == ["ok", "ok", "ok", "lost"]
+    assert tr.info["runs"]["tracked_fraction"] == [0.25, 0.75, 0.5]
+    assert tr.info["runs"]["tracked_fraction_spread"] == 0.5
+
+
+def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
+    """Known answer: the rendered camera path. 320x240, 30 calibration + 90 bending frames."""
+    from evo.core.geometry import umeyama_alignment
+
+    intr = intrinsics(320, 240)
+    # θ up to 0.75 rad: the full 1.5 rad sweep, where tracking is not yet reliable, is the
+    # benchmark's case (benchmarks/bench_vocab.py, docs/slam-backends.md).
+    poses = bending_trajectory(n_calib=30, n_traj=90, A=0.05)
+    tr = get_backend("orbslam3").run(sequence(poses, intr), intr, {"trajectory_start": 30})
+    assert len(tr) == 120 and "other_map" not in set(tr.state)
+    bending = tr.state[30:]
+    assert np.mean(bending == "ok") >= 0.8, "".join(s[0] for s in tr.state)
+    ok = tr.state == "ok"
+    est, ref = tr.T_slam_C[ok, :3, 3], poses[ok, :3, 3]
+    R, t, s = umeyama_alignment(est.T, ref.T, with_scale=True)
+    rmse = float(np.sqrt(np.mean(np.sum((ref - (s * est @ R.T + t)) ** 2, axis=1))))
+    path = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
+    assert rmse < 0.06 * path, (rmse, path)  # 320x240 monocular: 3-5 % of the path measured
+    # Orientation, independent of the world frames: rotation of each frame relative to the first.
+    Re, Rt = tr.T_slam_C[ok, :3, :3], poses[ok, :3, :3]
+    rel_e = np.einsum("ji,njk->nik", Re[0], Re)
+    rel_t = np.einsum("ji,njk->nik", Rt[0], Rt)
+    dR = np.einsum("nji,njk->nik", rel_e, rel_t)
+    ang = np.degrees(np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert np.degrees(np.arccos((np.trace(rel_t[-1]) - 1) / 2)) > 10  # the camera did rotate
+    assert ang.max() < 3.0, ang.max()
+    assert tr.info["timings"]["frames_per_s"] > 0 and tr.keyframe is not None and tr.keyframe.sum() >= 3
