@@ -191,3 +191,33 @@ def test_extreme_distortion() -> None:
     cam = PinholeCamera.from_fov(640, 480, 100.0, (-0.9, 0.0, 0.0, 0.0, 0.0))
     with pytest.raises(ArgumentError, match=r"not invertible over the 640x480 image"):
         Renderer(cam, cage_scene(0))
+
+
+def test_wrong_number_of_distortion_coefficients() -> None:
+    with pytest.raises(ArgumentError, match=r"camera dist: found 4 coefficients; expected 5"):
+        PinholeCamera(640, 480, 500.0, 500.0, 320.0, 240.0, (0.1, 0.0, 0.0, 0.0))  # type: ignore[arg-type]
+
+
+def test_room_too_small() -> None:
+    from softpipe.sim.scenes import room_scene
+
+    with pytest.raises(
+        ArgumentError, match=r"room size_m: found \(1.0, 6.0, 3.0\); expected every side >= 2 m"
+    ):
+        room_scene(0, (1.0, 6.0, 3.0))
+
+
+def test_cage_too_small() -> None:
+    with pytest.raises(ArgumentError, match=r"cage side_m: found 0.1; expected > 0.2 m"):
+        cage_scene(0, side_m=0.1)
+
+
+def test_boards_that_do_not_fit_the_cage() -> None:
+    with pytest.raises(ArgumentError, match=r"does not fit a quadrant of a 0.3 m floor"):
+        cage_scene(0, side_m=0.3)
+
+
+def test_scene_free_space(cage: Scene) -> None:
+    inside = np.array([[0.0, 0.0, 0.4]])
+    assert not cage.blocked(inside)[0]
+    assert cage.blocked(np.array([[0.0, 0.0, 0.01], [0.5, 0.0, 0.4]])).all()

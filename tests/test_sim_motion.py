@@ -167,3 +167,36 @@ def test_unknown_deformation() -> None:
 def test_start_pose_count() -> None:
     with pytest.raises(SimulationError, match=r"count: found 0"):
         start_poses(0, np.eye(4), 0)
+
+
+def test_delta_xy_bad_inputs() -> None:
+    with pytest.raises(SimulationError, match=r"segment length_m: found -1"):
+        delta_xy(TABLE_I["traj1"], -1.0, 1)
+    with pytest.raises(SimulationError, match=r"n_t: found 1; expected at least 2"):
+        delta_xy(TABLE_I["traj1"], 0.1, 1, n_t=1)
+
+
+def test_motion_needs_segments() -> None:
+    with pytest.raises(SimulationError, match=r"motion segments: found none"):
+        Motion(())
+
+
+def test_motion_needs_a_baseline_for_its_calibration_move() -> None:
+    with pytest.raises(SimulationError, match=r"motion baseline_m: found 0.0; expected > 0 m"):
+        Motion((SegmentMotion(TABLE_I["traj1"], 0.1),), baseline_m=0.0)
+
+
+def test_bad_rod_taper() -> None:
+    with pytest.raises(SimulationError, match=r"taper=1.5"):
+        RodModel(taper=1.5)
+
+
+def test_rod_q_shape() -> None:
+    with pytest.raises(SimulationError, match=r"q: found shape \(4, 3\); expected finite \(N, 2, 3\)"):
+        rod_camera_poses(np.zeros((4, 3)), _robot(), RodModel(), (0.0, 0.0, 9.81))
+
+
+def test_rod_shortened_to_nothing() -> None:
+    q = np.array([[[0.0, 0.0, -0.2]]])
+    with pytest.raises(SimulationError, match=r"segment length <= 0"):
+        rod_camera_poses(q, _robot(1), RodModel(), (0.0, 0.0, 9.81))

@@ -196,3 +196,45 @@ def test_truth_table_columns(trial: Path) -> None:
     assert list(df.columns) == ["frame", "t_camera_ns", "segment", "dx", "dy", "dl"]
     df = pd.read_parquet(trial / "truth" / "camera_poses.parquet")
     assert list(df.columns) == ["camera", "frame", "t_camera_ns", "tx", "ty", "tz", "qw", "qx", "qy", "qz"]
+
+
+def test_plan_bad_deformation() -> None:
+    with pytest.raises(SimulationError, match=r"deformation 'fem'; expected one of"):
+        dataclasses.replace(_small(), deformation="fem")
+
+
+def test_plan_bad_segment_length() -> None:
+    plan = _small()
+    with pytest.raises(SimulationError, match=r"segment seg1 length_m=0.0; expected > 0 m"):
+        dataclasses.replace(plan, segments=(dataclasses.replace(plan.segments[0], length_m=0.0),))
+
+
+def test_plan_bad_delta_radius() -> None:
+    plan = _small()
+    with pytest.raises(SimulationError, match=r"delta_radius_m=0.5; expected 0 < d < L0 = 0.11 m"):
+        dataclasses.replace(plan, segments=(dataclasses.replace(plan.segments[0], delta_radius_m=0.5),))
+
+
+def test_plan_camera_on_missing_segment() -> None:
+    plan = _small()
+    with pytest.raises(SimulationError, match=r"camera tip on segment 3; no such segment"):
+        dataclasses.replace(plan, cameras=(dataclasses.replace(plan.cameras[0], segment=3),))
+
+
+def test_bad_jobs(tmp_path: Path) -> None:
+    with pytest.raises(SimulationError, match=r"--jobs: found 0; expected >= 1"):
+        run_simulate("demo", tmp_path, jobs=0)
+
+
+def test_out_is_a_file(tmp_path: Path) -> None:
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(SimulationError, match=r"--out: .* exists and is not a folder"):
+        run_simulate("demo", f)
+
+
+def test_errors_of_other_modules_name_the_trial(tmp_path: Path) -> None:
+    plan = dataclasses.replace(_small(), crf=99)  # the video writer refuses crf > 51
+    with pytest.raises(SimulationError, match=r"trial small: crf: expected 0..51, found 99"):
+        run_simulate("demo", tmp_path, plans=[plan])
+    assert list(tmp_path.iterdir()) == []
