@@ -221,3 +221,15 @@ def test_scene_free_space(cage: Scene) -> None:
     inside = np.array([[0.0, 0.0, 0.4]])
     assert not cage.blocked(inside)[0]
     assert cage.blocked(np.array([[0.0, 0.0, 0.01], [0.5, 0.0, 0.4]])).all()
+
+
+def test_missing_scikit_image_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    from softpipe.errors import SimulationError
+    from softpipe.sim import scenes
+
+    monkeypatch.setitem(sys.modules, "skimage", None)
+    monkeypatch.setitem(sys.modules, "skimage.data", None)
+    with pytest.raises(SimulationError, match=r"scikit-image is not installed; expected the 'sim' extra"):
+        scenes._photo.__wrapped__("astronaut")

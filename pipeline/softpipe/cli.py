@@ -197,20 +197,23 @@ def simulate(
 
     Example: softpipe simulate --study demo --out datasets/raw
     """
-    from tqdm import tqdm
-
     from softpipe.sim.presets import study_plans
     from softpipe.stages.simulate import run_simulate
 
     plans = study_plans(study, seed)  # an unknown study fails here, before anything is shown or written
-    with tqdm(total=len(plans), desc=f"simulate {study}", unit="trial", file=sys.stderr) as bar:
+    try:
+        from tqdm import tqdm
+    except ImportError:  # the progress bar is a convenience; run without it
+        result = run_simulate(study, out, seed=seed, jobs=jobs, plans=plans)
+    else:
+        with tqdm(total=len(plans), desc=f"simulate {study}", unit="trial", file=sys.stderr) as bar:
 
-        def progress(done: int, total: int, trial: str) -> None:
-            bar.total = total
-            bar.set_postfix_str(trial)
-            bar.update(done - bar.n)
+            def progress(done: int, total: int, trial: str) -> None:
+                bar.total = total
+                bar.set_postfix_str(trial)
+                bar.update(done - bar.n)
 
-        result = run_simulate(study, out, seed=seed, jobs=jobs, plans=plans, progress=progress)
+            result = run_simulate(study, out, seed=seed, jobs=jobs, plans=plans, progress=progress)
     for path in result.trial_dirs:
         typer.echo(str(path))
 

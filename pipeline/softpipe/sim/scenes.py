@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from softpipe.errors import ArgumentError
+from softpipe.errors import ArgumentError, SimulationError
 
 FloatArray = NDArray[np.float64]
 Image = NDArray[np.uint8]
@@ -142,7 +142,12 @@ class Scene:
 
 @cache
 def _photo(name: str) -> Image:
-    import skimage.data
+    try:
+        import skimage.data
+    except ImportError as err:  # the photographs ship with the optional 'sim' extra
+        raise SimulationError(
+            "scenes: scikit-image is not installed; expected the 'sim' extra (pip install 'softpipe[sim]')"
+        ) from err
 
     loader: Callable[[], NDArray[np.generic]] = getattr(skimage.data, name)
     img = np.asarray(loader())
