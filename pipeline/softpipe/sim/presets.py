@@ -285,7 +285,7 @@ def multi_segment(seed: int, n_t: int = 120) -> list[TrialPlan]:
                 motion,
                 "pcc",
                 pose,
-                tags=(("trajectory", tname), ("length", L0), ("segments", 3)),
+                tags=(("trajectory", tname), ("length", L0), ("segments", 3), ("start_pose", 0)),
             )
         )
     return plans
