@@ -58,7 +58,7 @@ def render(T_W_C: NDArray[np.float64], intr: Intr) -> NDArray[np.uint8]:
     """Grayscale view (H, W) from camera pose T_W_C inside the box room (convex: the first wall a
     ray hits is the one it sees, so no depth sorting is needed)."""
     h, w = intr.height, intr.width
-    rays = (_pixel_rays(intr) @ T_W_C[:3, :3].T.astype(np.float32)).reshape(h, w, 3)  # in W
+    rays = _pixel_rays(intr) @ T_W_C[:3, :3].T.astype(np.float32)  # (h * w, 3) in W
     o = T_W_C[:3, 3]
     # Walls: (axis, coordinate, texture index, in-plane axes)
     walls = [
@@ -67,26 +67,26 @@ def render(T_W_C: NDArray[np.float64], intr: Intr) -> NDArray[np.uint8]:
         (1, ROOM_HALF[1], 4, (0, 2)), (1, -ROOM_HALF[1], 5, (0, 2)),
     ]  # fmt: skip
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.stack([(c - o[ax]) / rays[..., ax] for ax, c, _, _ in walls])
+        t = np.stack([(c - o[ax]) / rays[:, ax] for ax, c, _, _ in walls])  # (6, h * w)
     t[~(t > 0)] = np.inf
     which = np.argmin(t, axis=0)
-    t_hit = np.take_along_axis(t, which[None], 0)[0]
-    p = o.astype(np.float32) + rays * t_hit[..., None]
     texel = 0.0012  # m per texture pixel
-    out = np.zeros((h, w), np.uint8)
+    out = np.zeros(h * w, np.uint8)
     tex = _textures()
     for j, (_, _, ti, (a1, a2)) in enumerate(walls):
-        m = which == j
-        if not m.any():
+        idx = np.flatnonzero(which == j)
+        if idx.size == 0:
             continue
+        p = o.astype(np.float32) + rays[idx] * t[j, idx, None]
         img = tex[ti]
         th, tw = img.shape
         # Mirror-tile the photograph over the wall (reflect border) so that every texel is real.
-        mx = (p[..., a1] / texel + tw / 2).astype(np.float32)
-        my = (p[..., a2] / texel + th / 2).astype(np.float32)
-        warped = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
-        out[m] = warped[m]
-    return out
+        pad = (-idx.size) % 1024  # remap wants maps narrower than 32767: fold into rows of 1024
+        mx = np.pad(p[:, a1] / texel + tw / 2, (0, pad)).astype(np.float32).reshape(-1, 1024)
+        my = np.pad(p[:, a2] / texel + th / 2, (0, pad)).astype(np.float32).reshape(-1, 1024)
+        vals = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+        out[idx] = vals.ravel()[: idx.size]
+    return out.reshape(h, w)
 
 
 @cache
@@ -249,10 +249,10 @@ def test_runs_keep_the_run_with_most_ok_frames(monkeypatch: pytest.MonkeyPatch) 
 
 
 def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
-    """Known answer: the rendered camera path. 320x240, 30 calibration + 90 bending frames."""
+    """Known answer: the rendered camera path. 480x360, 30 calibration + 90 bending frames."""
     from evo.core.geometry import umeyama_alignment
 
-    intr = intrinsics(320, 240)
+    intr = intrinsics(480, 360)
     # θ up to 0.75 rad: the full 1.5 rad sweep, where tracking is not yet reliable, is the
     # benchmark's case (benchmarks/bench_vocab.py, docs/slam-backends.md).
     poses = bending_trajectory(n_calib=30, n_traj=90, A=0.05)
@@ -265,13 +265,14 @@ def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
     R, t, s = umeyama_alignment(est.T, ref.T, with_scale=True)
     rmse = float(np.sqrt(np.mean(np.sum((ref - (s * est @ R.T + t)) ** 2, axis=1))))
     path = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
-    assert rmse < 0.06 * path, (rmse, path)  # 320x240 monocular: 3-5 % of the path measured
+    assert rmse < 0.04 * path, (rmse, path)  # measured here: 0.8-1.3 % of the path
     # Orientation, independent of the world frames: rotation of each frame relative to the first.
     Re, Rt = tr.T_slam_C[ok, :3, :3], poses[ok, :3, :3]
     rel_e = np.einsum("ji,njk->nik", Re[0], Re)
     rel_t = np.einsum("ji,njk->nik", Rt[0], Rt)
     dR = np.einsum("nji,njk->nik", rel_e, rel_t)
     ang = np.degrees(np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)))
-    assert np.degrees(np.arccos((np.trace(rel_t[-1]) - 1) / 2)) > 10  # the camera did rotate
+    turned = np.degrees(np.arccos(np.clip((np.trace(rel_t, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert turned.max() > 30  # the camera did rotate
     assert ang.max() < 3.0, ang.max()
     assert tr.info["timings"]["frames_per_s"] > 0 and tr.keyframe is not None and tr.keyframe.sum() >= 3
