@@ -1,0 +1,91 @@
+"""COLMAP backend: a tiny rendered sequence reconstructed up to Sim(3); model selection; bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+pycolmap = pytest.importorskip("pycolmap")
+
+from softpipe.errors import ArgumentError, ConfigError  # noqa: E402
+from softpipe.slam import get_backend  # noqa: E402
+from softpipe.slam.colmap import DEFAULTS, ColmapBackend  # noqa: E402
+
+from .test_orbslam3 import bending_trajectory, intrinsics, sequence  # noqa: E402
+
+
+def test_reconstructs_a_tiny_bending_sequence() -> None:
+    """Known answer: 20 rendered frames at 320x240 (lateral move, then bending), camera path."""
+    from evo.core.geometry import umeyama_alignment
+
+    intr = intrinsics(320, 240)
+    poses = bending_trajectory(n_calib=8, n_traj=24, A=0.08)[:20]
+    tr = get_backend("colmap").run(
+        sequence(poses, intr), intr, {"max_features": 1024, "overlap": 5, "num_threads": 2}
+    )
+    ok = tr.state == "ok"
+    assert ok.mean() >= 0.9, tr.state
+    est, ref = tr.T_slam_C[ok, :3, 3], poses[ok, :3, 3]
+    R, t, s = umeyama_alignment(est.T, ref.T, with_scale=True)
+    rmse = float(np.sqrt(np.mean(np.sum((ref - (s * est @ R.T + t)) ** 2, axis=1))))
+    path = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
+    assert rmse < 0.02 * path, (rmse, path)
+    # Rotations agree after the same alignment (SfM has no monocular drift over 20 frames).
+    dR = np.einsum("ij,njk,nlk->nil", R, tr.T_slam_C[ok, :3, :3], poses[ok, :3, :3])
+    ang = np.degrees(np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert ang.max() < 2.0
+    assert tr.map_points is not None and len(tr.map_points) > 100
+    assert tr.tracked_points[ok].min() > 20
+    assert tr.info["kept_model"] in {m["model"] for m in tr.info["maps"]}
+
+
+def _image(name: str, pose: bool = True) -> SimpleNamespace:
+    cfw = SimpleNamespace(matrix=lambda: np.eye(4)[:3])
+    return SimpleNamespace(name=name, has_pose=pose, cam_from_world=cfw, num_points3D=30)
+
+
+def test_model_holding_the_trajectory_start_is_kept() -> None:
+    def rec(frames: list[int]) -> SimpleNamespace:
+        imgs = {i: _image(f"frame_{f:08d}.png") for i, f in enumerate(frames)}
+        return SimpleNamespace(images=imgs, points3D={0: SimpleNamespace(xyz=np.zeros(3))})
+
+    # Model 0 covers the calibration move, model 1 the trajectory from frame 4 on.
+    models = {0: rec([0, 1, 2, 3]), 1: rec([4, 5, 6, 8])}
+    p = {**DEFAULTS, "trajectory_start": 4, "global_ba": False}
+    fake = SimpleNamespace(__version__="test")
+    tr = ColmapBackend()._assemble(np.arange(9), models, p, {"map_s": 1.0}, fake)
+    assert tr.state.tolist() == ["other_map"] * 4 + ["ok"] * 3 + ["lost", "ok"]
+    assert tr.map_id.tolist() == [0, 0, 0, 0, 1, 1, 1, -1, 1]
+    assert np.isnan(tr.T_slam_C[:4]).all() and np.allclose(tr.T_slam_C[4], np.eye(4))
+
+
+@pytest.mark.parametrize(
+    ("params", "error", "match"),
+    [
+        ({"bogus": 1}, ConfigError, r"unknown parameter\(s\) \['bogus'\]"),
+        ({"overlap": 0}, ArgumentError, r"overlap: found 0; expected an integer >= 1"),
+        (
+            {"vocab_tree": "/nonexistent/tree.bin"},
+            ArgumentError,
+            "expected a local COLMAP vocabulary-tree file",
+        ),
+    ],
+)
+def test_bad_params(params: dict[str, object], error: type[Exception], match: str) -> None:
+    with pytest.raises(error, match=match):
+        ColmapBackend().run([], intrinsics(320, 240), params)
+
+
+def test_too_few_frames(tmp_path: Path) -> None:
+    with pytest.raises(ArgumentError, match=r"1 frame\(s\) given; expected at least 2"):
+        ColmapBackend().run([(0, np.zeros((240, 320), np.uint8))], intrinsics(320, 240), {})
+
+
+def test_too_many_distortion_terms() -> None:
+    intr = intrinsics(320, 240)
+    bad = type(intr)(intr.width, intr.height, intr.K, np.r_[np.zeros(8), 0.1, 0, 0, 0])
+    with pytest.raises(ArgumentError, match="COLMAP takes at most 8"):
+        ColmapBackend().run([], bad, {})
