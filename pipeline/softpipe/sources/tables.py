@@ -195,10 +195,12 @@ SHAPE = register(
             Column("t_ns", "int64", "frame time on the reference clock", "ns"),
             Column("segment", "string", "segment name"),
             Column("camera", "string", "camera fitted on this segment"),
-            Column("dx", "float64", "Delta_x of the segment", "m"),
-            Column("dy", "float64", "Delta_y of the segment", "m"),
-            Column("dl", "float64", "elongation delta L of the segment", "m"),
-            Column("cost", "float64", "final cost f_t + lambda_R f_R"),
+            Column("dx", "float64", "Delta_x of the segment; null where not projected", "m", nullable=True),
+            Column("dy", "float64", "Delta_y of the segment; null where not projected", "m", nullable=True),
+            Column("dl", "float64", "elongation delta L; null where not projected", "m", nullable=True),
+            Column(
+                "cost", "float64", "final cost f_t + lambda_R f_R; null where not projected", nullable=True
+            ),
             Column("converged", "bool", "whether the solver converged"),
             *_pose_columns("", "of the projected camera C in S0"),
         ),

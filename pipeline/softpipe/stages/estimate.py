@@ -389,7 +389,10 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     bb_parts = []
     if ok.any():
         s, points, _ = kinematics.backbone(res.q[ok], robot, samples_per_segment=params.backbone_samples)
-        seg_of = np.repeat([seg.name for seg in robot.segments], len(s) // robot.n_segments)
+        # The base point (s = 0) belongs to the first segment; each segment owns its samples up to its tip.
+        bounds = np.cumsum([seg.length_m for seg in robot.segments])
+        seg_idx = np.minimum(np.searchsorted(bounds, s - 1e-12, side="left"), robot.n_segments - 1)
+        seg_of = np.array([robot.segments[k].name for k in seg_idx])
         n_ok = int(ok.sum())
         bb_parts.append(
             pd.DataFrame(
