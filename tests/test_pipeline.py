@@ -156,3 +156,54 @@ def test_failed_estimate_is_reported_not_crashed(tmp_path: Path) -> None:
     res = run_report(trials, ReportParams(pdf=False), tmp_path / "rep")
     assert res.failed == 1
     assert "upstream estimate: never initialised" in (tmp_path / "rep" / "index.html").read_text()
+
+
+def test_three_segments_replayed_truth_recover_every_segment(tmp_path: Path) -> None:
+    """Three segments, three cameras: Algorithm 1 base to tip recovers each segment's q."""
+    from scipy.spatial.transform import Rotation
+
+    from softpipe.sim import presets
+    from softpipe.sim.camera import PinholeCamera
+    from softpipe.sim.motion import Motion
+    from softpipe.sources.trajectory import Trajectory, write_tum
+    from softpipe.stages.estimate import EstimateParams, run_estimate
+    from softpipe.stages.ingest import IngestParams, run_ingest
+    from softpipe.stages.simulate import write_trial
+
+    plan = presets.multi_segment(seed=0)[1]
+    motion = Motion(plan.motion.segments, n_t=30, calib_frames=20, baseline_m=plan.motion.baseline_m)
+    plan = dataclasses.replace(
+        plan, name="tri", motion=motion, camera=PinholeCamera.pi_camera_v2(426, 240), dropped_frames=0
+    )
+    write_trial(plan, tmp_path / "raw")
+    interim = tmp_path / "interim"
+    run_ingest(tmp_path / "raw" / "tri", IngestParams(), interim)
+    frames = pd.read_parquet(interim / "frames.parquet")
+    truth = pd.read_parquet(tmp_path / "raw" / "tri" / "truth" / "camera_poses.parquet")
+    rng = np.random.default_rng(2)
+    replay = {}
+    for cam in ("cam1", "cam2", "cam3"):
+        tr = truth[truth.camera == cam].sort_values("frame")
+        T = transform_from_pose7(tr[POSE].to_numpy())
+        R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+        s = float(rng.uniform(0.5, 20))
+        T_slam = T.copy()
+        T_slam[:, :3, :3] = R @ T[:, :3, :3]
+        T_slam[:, :3, 3] = s * (T[:, :3, 3] @ R.T) + rng.normal(size=3)
+        t_cam = frames[frames.camera == cam].sort_values("frame")["t_camera_ns"].to_numpy()
+        write_tum(tmp_path / f"{cam}.tum", Trajectory(t_cam[tr["frame"].to_numpy()], T_slam))
+        replay[cam] = str(tmp_path / f"{cam}.tum")
+    # no calibration baseline is used: every camera's scale comes from the kinematics
+    params = EstimateParams(backend="replay", replay=replay, scale="kinematics")
+    res = run_estimate(interim, params, tmp_path / "processed")
+    assert all(info["scale_source"] == "kinematics" for info in res.cameras.values())
+    shape = pd.read_parquet(tmp_path / "processed" / "shape.parquet")
+    q_true = pd.read_parquet(tmp_path / "raw" / "tri" / "truth" / "q.parquet")
+    merged = shape.merge(q_true, on=["frame", "segment"], suffixes=("", "_true"))
+    assert sorted(merged.segment.unique()) == ["seg1", "seg2", "seg3"]
+    assert len(merged) == 3 * 30
+    for seg, g in merged.groupby("segment"):
+        err = np.hypot(g["dx"] - g["dx_true"], g["dy"] - g["dy_true"]).max()
+        assert err < 1e-4, (seg, err)
+    backbone = pd.read_parquet(tmp_path / "processed" / "backbone.parquet")
+    assert set(backbone.segment) == {"seg1", "seg2", "seg3"}
