@@ -1,0 +1,125 @@
+"""Throughput of the whole estimate stage (JSON on stdout): frames/s per backend and resolution.
+
+    python benchmarks/bench_estimate.py [--backends orbslam3,colmap] [--colmap-frames 40] [--keep DIR]
+
+Clips: the paper-sim trial sim_traj2_L030_p0 (60 calibration + 120 trajectory frames, room scene)
+rendered at 640x480 (the preset) and at 960x540 (same 61.9 degree field of view), written as
+trial folders and ingested; then ``run_estimate`` is timed, which decodes the H.264 video, runs
+SLAM (in its child process, as in production), aligns to S0 and projects onto the PCC model.
+frames/s = frames in the video / wall time of run_estimate, decode and process start included.
+
+ORB-SLAM3 is run with its default feeding pace (``estimate.orbslam3.pace_fps`` = 20: the stage
+cannot go faster than that by design, see softpipe.slam.orbslam3) and unpaced (``pace_fps`` = 0,
+the tracker's own speed). COLMAP runs on a short clip (``--colmap-frames`` frames: 2/3 calibration
+move, 1/3 trajectory) at 640x480 only: it is offline SfM at about a second a frame.
+Targets for ORB-SLAM3 on a 2-core machine: >= 30 frames/s at 640x480 and >= 15 at 960x540.
+Figures measured on a shared machine are provisional.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from softpipe.params import parse_params
+from softpipe.sim.camera import PinholeCamera
+from softpipe.sim.presets import TrialPlan, study_plans
+from softpipe.stages.estimate import EstimateParams, run_estimate
+from softpipe.stages.ingest import IngestParams, run_ingest
+from softpipe.stages.simulate import write_trial
+
+TRIAL = "sim_traj2_L030_p0"
+TARGETS = {"640x480": 30.0, "960x540": 15.0}
+
+
+def _plan(width: int, height: int, frames: int | None) -> TrialPlan:
+    plan = next(p for p in study_plans("paper-sim", 0) if p.name == TRIAL)
+    cam = plan.camera
+    if (cam.width, cam.height) != (width, height):
+        hfov = 2 * math.degrees(math.atan((cam.width / 2.0) / cam.fx))
+        cam = PinholeCamera.from_fov(width, height, hfov, cam.dist)
+    motion = plan.motion
+    if frames is not None:
+        calib = max(2 * frames // 3, 2)
+        motion = dataclasses.replace(motion, calib_frames=calib, n_t=max(frames - calib, 2))
+    return dataclasses.replace(
+        plan, name=f"{TRIAL}_{width}x{height}_{frames or 'all'}", camera=cam, motion=motion
+    )
+
+
+def _prepare(work: Path, width: int, height: int, frames: int | None) -> Path:
+    raw = write_trial(_plan(width, height, frames), work / "raw")
+    interim = work / "interim" / raw.name
+    run_ingest(raw, parse_params(IngestParams, {}), interim)
+    return interim
+
+
+def _time_estimate(interim: Path, out: Path, values: dict[str, Any]) -> dict[str, Any]:
+    params = parse_params(EstimateParams, values)
+    t0 = time.perf_counter()
+    res = run_estimate(interim, params, out)
+    wall = time.perf_counter() - t0
+    doc = json.loads((out / "estimate.json").read_text(encoding="utf-8"))
+    cams = doc["cameras"]
+    frames = int(next(iter(cams.values()))["frames_total"])
+    return {
+        "frames": frames,
+        "seconds": round(wall, 2),
+        "frames_per_s": round(frames / wall, 1),
+        "slam_s": {k: v for k, v in doc["timings_s"].items() if k.startswith("slam_")},
+        "tracked_fraction": {c: round(v["tracked_fraction"], 3) for c, v in cams.items()},
+        "scale_source": {c: v["scale_source"] for c, v in cams.items()},
+        "warnings": len(res.warnings),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--backends", default="orbslam3,colmap")
+    ap.add_argument("--sizes", default="640x480,960x540", help="ORB-SLAM3 resolutions")
+    ap.add_argument("--colmap-frames", type=int, default=40)
+    ap.add_argument("--keep", type=Path, default=None, help="keep the clips and outputs in this folder")
+    a = ap.parse_args(argv)
+    backends = a.backends.split(",")
+    with tempfile.TemporaryDirectory(prefix="bench_estimate_") as tmp:
+        work = a.keep or Path(tmp)
+        results: list[dict[str, Any]] = []
+        if "orbslam3" in backends:
+            for size in a.sizes.split(","):
+                w, h = (int(v) for v in size.split("x"))
+                t0 = time.perf_counter()
+                interim = _prepare(work, w, h, None)
+                prep = round(time.perf_counter() - t0, 1)
+                for pace in (20.0, 0.0):
+                    values = {"backend": "orbslam3", "orbslam3": {"pace_fps": pace}}
+                    out = work / "processed" / f"{interim.name}_pace{pace:g}"
+                    row = {"backend": "orbslam3", "size": size, "pace_fps": pace, "prepare_s": prep}
+                    row |= _time_estimate(interim, out, values)
+                    row["target_frames_per_s"] = TARGETS.get(size)
+                    row["meets_target"] = row["frames_per_s"] >= TARGETS.get(size, 0.0)
+                    results.append(row)
+        if "colmap" in backends:
+            interim = _prepare(work, 640, 480, a.colmap_frames)
+            out = work / "processed" / f"{interim.name}_colmap"
+            results.append(
+                {"backend": "colmap", "size": "640x480"} | _time_estimate(interim, out, {"backend": "colmap"})
+            )
+    print(
+        json.dumps(
+            {"benchmark": "estimate stage", "trial": TRIAL, "cpus": os.cpu_count(), "results": results},
+            indent=1,
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

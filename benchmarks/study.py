@@ -1,0 +1,345 @@
+"""Acceptance studies: simulate a study, run the whole pipeline on it, print one JSON document.
+
+    python benchmarks/study.py --study paper-sim --backend orbslam3 --out benchmarks/results/sim \
+        [--only 'traj1.*L015'] [--jobs 1] [--seed 0] [--reuse-raw OTHER_OUT/raw]
+
+Folders under ``--out`` (resumable: a rerun simulates only missing trials, and the batch runner
+skips every stage whose inputs, parameters and code did not change)::
+
+    raw/<trial>                       simulated trial folders (shared by every backend)
+    interim/<trial>                   ingest
+    <backend>/processed/<trial>       estimate with that backend
+    <backend>/trials/<trial>          evaluate
+    <backend>/report/                 the report stage (index.html, summary.csv, aggregates.csv)
+    <backend>/params.yaml             the params the batch stages read (estimate.backend)
+
+The batch stages run over every trial present under ``raw/`` (so an earlier, larger selection
+stays up to date rather than being removed); the JSON describes the trials selected by
+``--only`` (a regular expression searched in the trial name). ``--reuse-raw`` hard-links the
+selected trials from another study folder's ``raw/`` instead of rendering them again (the same
+seed renders the same bytes, so this only saves time).
+
+JSON (stdout): ``trials`` (per trial and camera: e_t [%], e_R, e_θz [rad] for SLAM alone and
+after projection, tracked fraction, scale and its source, warnings, failure reason), ``cells``
+(Tables II/III style per (trajectory, length): mean ± std (min, max) over start poses via
+softpipe.stages.report.aggregate_rows, plus the fraction of trials whose every camera tracked
+>= 95 % of its frames), ``paper`` (the seed paper's means for the same cells, where it has
+them) and ``timings_s`` (wall time of each stage, summed over the trials it ran).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from softpipe.errors import ConfigError
+from softpipe.sim.presets import STUDIES, TrialPlan, study_plans
+from softpipe.stages.batch import TrialOutcome, run_stage_batch
+from softpipe.stages.report import (
+    ReportParams,
+    aggregate_rows,
+    load_results,
+    run_report,
+    summary_rows,
+)
+from softpipe.stages.simulate import run_simulate
+
+BACKENDS = ("orbslam3", "colmap")
+TRACKED_OK = 0.95
+CELL_KEYS = ("trajectory", "length")
+
+# The seed paper's means (Table II e_t [%], Table III e_R and e_θz [rad]) per (trajectory, L0 [m]),
+# as (before projection, after projection); Table IV (lab, L0 = 0.11 m) averaged over two runs.
+PAPER_SIM: dict[tuple[str, float], dict[str, tuple[float, float]]] = {
+    ("traj1", 0.15): {"e_t": (9, 0.4), "e_R": (0.010, 0.007), "e_tz": (0.005, 0.005)},
+    ("traj1", 0.30): {"e_t": (7, 2), "e_R": (0.016, 0.012), "e_tz": (0.009, 0.008)},
+    ("traj1", 1.00): {"e_t": (3, 1.0), "e_R": (0.027, 0.027), "e_tz": (0.02, 0.02)},
+    ("traj2", 0.15): {"e_t": (9, 0.7), "e_R": (0.02, 0.02), "e_tz": (0.01, 0.01)},
+    ("traj2", 0.30): {"e_t": (6, 0.7), "e_R": (0.011, 0.016), "e_tz": (0.006, 0.005)},
+    ("traj2", 1.00): {"e_t": (1.9, 0.6), "e_R": (0.015, 0.019), "e_tz": (0.009, 0.013)},
+    ("traj3", 0.15): {"e_t": (6, 2), "e_R": (0.1, 0.1), "e_tz": (0.1, 0.1)},
+    ("traj3", 0.30): {"e_t": (2.6, 0.5), "e_R": (0.010, 0.02), "e_tz": (0.006, 0.005)},
+    ("traj3", 1.00): {"e_t": (6, 2), "e_R": (0.2, 0.2), "e_tz": (0.1, 0.1)},
+}
+PAPER_LAB: dict[tuple[str, float], dict[str, tuple[float, float]]] = {
+    ("traj1", 0.11): {"e_t": (20.3, 9.1), "e_R": (0.145, 0.130), "e_tz": (0.079, 0.080)},
+    ("traj2", 0.11): {"e_t": (14.2, 8.9), "e_R": (0.103, 0.099), "e_tz": (0.068, 0.067)},
+    ("traj3", 0.11): {"e_t": (9.1, 5.0), "e_R": (0.126, 0.120), "e_tz": (0.084, 0.084)},
+}
+
+
+def select_plans(study: str, seed: int, only: str | None) -> list[TrialPlan]:
+    """The study's trial plans whose name matches the regular expression ``only`` (all when None)."""
+    plans = study_plans(study, seed)
+    if only is None:
+        return plans
+    try:
+        pattern = re.compile(only)
+    except re.error as err:
+        raise ConfigError(f"--only: {only!r} is not a regular expression: {err}") from err
+    chosen = [p for p in plans if pattern.search(p.name)]
+    if not chosen:
+        names = ", ".join(p.name for p in plans[:4])
+        raise ConfigError(
+            f"--only: {only!r} matches none of the {len(plans)} trials of {study} ({names}, ...)"
+        )
+    return chosen
+
+
+def _num(v: Any) -> float | None:
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        return {}
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    return doc if isinstance(doc, dict) else {}
+
+
+def plan_tags(plan: TrialPlan) -> dict[str, Any]:
+    """A plan's tags as the report reads them from trial.yaml (failed trials carry no metrics.json)."""
+    return dict(plan.tags)
+
+
+def trial_records(
+    plans: list[TrialPlan], interim: Path, processed: Path, trials: Path
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Per trial and camera: the report's summary row joined with estimate.json's camera entry.
+
+    Returns (records for the JSON, rows for aggregate_rows). A failed trial gives one record with
+    its reason (from the first stage that failed) and the plan's tags, so it still counts in the
+    tracked-fraction denominator of its cell.
+    """
+    wanted = {p.name: p for p in plans}
+    results = [r for r in load_results(trials) if r.name in wanted] if trials.is_dir() else []
+    by_trial: dict[str, list[dict[str, Any]]] = {}
+    for row in summary_rows(results):
+        by_trial.setdefault(row["trial"], []).append(row)
+    records: list[dict[str, Any]] = []
+    rows: list[dict[str, Any]] = []
+    for name, plan in wanted.items():
+        tags = plan_tags(plan)
+        est = _read_json(processed / name / "estimate.json")
+        ingest = _read_json(interim / name / "ingest.json")
+        trial_rows = by_trial.get(name)
+        if not trial_rows:
+            reason = "not run"
+            for folder in (interim / name, processed / name, trials / name):
+                failed = _read_json(folder / "failed.json")
+                if failed:
+                    reason = f"{failed.get('stage', '?')}: {failed.get('reason', '')}"
+                    break
+            trial_rows = [{"trial": name, "status": "failed", "camera": "", "reason": reason}]
+        for row in trial_rows:
+            # The plan's tags win over the report's (identical for simulated trials; present for failures).
+            row = {**row, **{f"tag:{k}": v for k, v in tags.items()}}
+            rows.append(row)
+            cam = row.get("camera", "")
+            ecam = (est.get("cameras") or {}).get(cam, {}) if cam else {}
+            rec: dict[str, Any] = {
+                "trial": name,
+                "camera": cam,
+                "status": row["status"],
+                "reason": row.get("reason", ""),
+                "tags": tags,
+            }
+            if row["status"] == "ok" and cam:
+                for short in ("e_t", "e_R", "e_tz"):
+                    for part in ("slam", "projected"):
+                        rec[f"{short}_{part}"] = _num(row.get(f"{short}_{part}"))
+                rec["tracked_fraction"] = _num(row.get("tracked_fraction"))
+                rec["frames_evaluated"] = row.get("frames_evaluated")
+                rec["frames_total"] = row.get("frames_total")
+            rec["scale_source"] = ecam.get("scale_source")
+            rec["scale"] = _num(ecam.get("scale"))
+            if "tracked_fraction" not in rec and ecam:
+                rec["tracked_fraction"] = _num(ecam.get("tracked_fraction"))
+            rec["sync_offset_s"] = _num((ingest.get("sync") or {}).get("offset_s"))
+            rec["warnings"] = list(est.get("warnings") or [])
+            rec["estimate_s"] = _num((est.get("timings_s") or {}).get("total"))
+            records.append(rec)
+    return records, rows
+
+
+def _cell_key(record: dict[str, Any]) -> tuple[str, float]:
+    return str(record["tags"].get("trajectory")), float(record["tags"].get("length", math.nan))
+
+
+def cell_table(
+    rows: list[dict[str, Any]], records: list[dict[str, Any]], paper: dict[tuple[str, float], Any]
+) -> list[dict[str, Any]]:
+    """Tables II/III style cells per (trajectory, length), with the tracked >= 95 % fraction.
+
+    Statistics come from report.aggregate_rows (failed trials are left out of mean ± std, as the
+    report does); ``n_trials`` counts every selected trial of the cell, ``tracked_95`` the fraction
+    of them whose every camera tracked at least 95 % of its frames (a failed trial counts as not).
+    """
+    aggs = [a for a in aggregate_rows(rows, CELL_KEYS) if a["group"] == " × ".join(CELL_KEYS)]
+    cells = []
+    for a in aggs:
+        traj, length = a["value"].split(" / ")
+        members = [r for r in records if _cell_key(r) == (traj, float(length))]
+        per_trial = tracked_per_trial(members)
+        cell: dict[str, Any] = {
+            "trajectory": traj,
+            "length": float(length),
+            "n_rows": a["n"],
+            "n_trials": len(per_trial),
+            "n_failed": sum(1 for r in members if r["status"] != "ok"),
+            "tracked_95": (sum(per_trial.values()) / len(per_trial)) if per_trial else None,
+        }
+        for short in ("e_t", "e_R", "e_tz"):
+            for part in ("slam", "projected"):
+                col = f"{short}_{part}"
+                cell[col] = {s: _num(a[f"{col}_{s}"]) for s in ("mean", "std", "min", "max")}
+        ref = paper.get((traj, round(float(length), 2)))
+        if ref is not None:
+            cell["paper"] = {
+                f"{k}_{part}": v[i] for k, v in ref.items() for i, part in enumerate(("slam", "projected"))
+            }
+        cells.append(cell)
+    # aggregate_rows only sees evaluated rows; a cell whose trials all failed is listed here too.
+    seen = {(c["trajectory"], c["length"]) for c in cells}
+    for r in records:
+        key = _cell_key(r)
+        if key not in seen:
+            seen.add(key)
+            n = len({m["trial"] for m in records if _cell_key(m) == key})
+            cells.append(
+                {"trajectory": key[0], "length": key[1], "n_rows": 0, "n_trials": n, "n_failed": n}
+                | {"tracked_95": 0.0}
+            )
+    return sorted(cells, key=lambda c: (c["trajectory"], c["length"]))
+
+
+def _outcomes(outs: list[TrialOutcome], wanted: set[str]) -> dict[str, Any]:
+    mine = [o for o in outs if o.trial in wanted]
+    return {
+        "done": sum(o.status == "done" for o in mine),
+        "skipped": sum(o.status == "skipped" for o in mine),
+        "failed": sum(o.status == "failed" for o in mine),
+        "seconds": round(sum(o.seconds for o in mine), 2),
+    }
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def run_study(
+    study: str,
+    backend: str,
+    out: Path,
+    only: str | None = None,
+    jobs: int = 1,
+    seed: int = 0,
+    reuse_raw: Path | None = None,
+    report: bool = True,
+) -> dict[str, Any]:
+    """Simulate the selected trials (missing ones only), run ingest/estimate/evaluate/report, summarise."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend: found {backend!r}; expected one of {list(BACKENDS)}")
+    plans = select_plans(study, seed, only)
+    raw, interim = out / "raw", out / "interim"
+    bdir = out / backend
+    processed, trials, report_dir = bdir / "processed", bdir / "trials", bdir / "report"
+    bdir.mkdir(parents=True, exist_ok=True)
+    params_path = bdir / "params.yaml"
+    params_path.write_text(yaml.safe_dump({"estimate": {"backend": backend}}), encoding="utf-8")
+    timings: dict[str, Any] = {}
+
+    todo = [p for p in plans if not (raw / p.name / "trial.yaml").is_file()]
+    if reuse_raw is not None:
+        for p in list(todo):
+            src = reuse_raw / p.name
+            if (src / "trial.yaml").is_file():
+                # Hard links: the same seed renders the same bytes, so a copy would only cost time.
+                shutil.copytree(src, raw / p.name, copy_function=os.link)
+                todo.remove(p)
+    t0 = time.perf_counter()
+    if todo:
+        _log(f"[simulate] {len(todo)} trial(s)")
+        run_simulate(study, raw, seed=seed, jobs=jobs, plans=todo)
+    timings["simulate"] = {"trials": len(todo), "seconds": round(time.perf_counter() - t0, 2)}
+
+    wanted = {p.name for p in plans}
+    stages = (
+        ("ingest", raw, interim, None),
+        ("estimate", interim, processed, None),
+        ("evaluate", processed, trials, interim),
+    )
+    for stage, src, dst, interim_root in stages:
+        t0 = time.perf_counter()
+        outs = run_stage_batch(stage, src, dst, params_path, interim_root=interim_root, progress=_log)
+        timings[stage] = {**_outcomes(outs, wanted), "wall_s_all_trials": round(time.perf_counter() - t0, 2)}
+    if report:
+        t0 = time.perf_counter()
+        res = run_report(trials, ReportParams.model_validate({"pdf": False}), report_dir)
+        timings["report"] = {"seconds": round(time.perf_counter() - t0, 2), "trials": res.trials}
+
+    records, rows = trial_records(plans, interim, processed, trials)
+    paper = PAPER_LAB if study == "paper-lab" else PAPER_SIM if study == "paper-sim" else {}
+    return {
+        "study": study,
+        "backend": backend,
+        "seed": seed,
+        "only": only,
+        "out": str(out),
+        "n_trials": len(plans),
+        "n_failed": len({r["trial"] for r in records if r["status"] != "ok"}),
+        "tracked_95_all": _tracked_all(records),
+        "cells": cell_table(rows, records, paper),
+        "trials": records,
+        "timings_s": timings,
+        "machine": {"cpus": os.cpu_count()},
+    }
+
+
+def tracked_per_trial(records: list[dict[str, Any]]) -> dict[str, bool]:
+    """Trial -> whether it was evaluated and every camera tracked >= TRACKED_OK of its frames."""
+    per: dict[str, bool] = {}
+    for r in records:
+        tf = r.get("tracked_fraction")
+        good = r["status"] == "ok" and tf is not None and tf >= TRACKED_OK
+        per[r["trial"]] = per.get(r["trial"], True) and good
+    return per
+
+
+def _tracked_all(records: list[dict[str, Any]]) -> float | None:
+    per = tracked_per_trial(records)
+    return sum(per.values()) / len(per) if per else None
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--study", required=True, choices=STUDIES)
+    ap.add_argument("--backend", default="orbslam3", choices=BACKENDS)
+    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--only", default=None, help="regular expression searched in the trial names")
+    ap.add_argument("--jobs", type=int, default=1, help="simulation worker processes")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--reuse-raw", type=Path, default=None, help="another study folder's raw/ to link from")
+    ap.add_argument("--no-report", action="store_true", help="skip the report stage")
+    a = ap.parse_args(argv)
+    doc = run_study(a.study, a.backend, a.out, a.only, a.jobs, a.seed, a.reuse_raw, not a.no_report)
+    print(json.dumps(doc, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
