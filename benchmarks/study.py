@@ -325,6 +325,56 @@ def _tracked_all(records: list[dict[str, Any]]) -> float | None:
     return sum(per.values()) / len(per) if per else None
 
 
+def _stat(d: dict[str, float | None] | None, digits: int = 2) -> str:
+    if not d or d.get("mean") is None:
+        return "—"
+    g = f"{{:.{digits}g}}"
+    return f"{g.format(d['mean'])} ± {g.format(d['std'])} ({g.format(d['min'])}, {g.format(d['max'])})"
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    """The cells (Tables II/III style, with the paper's means) and the per-trial rows as Markdown."""
+    out = [
+        f"{doc['study']}, {doc['backend']}: {doc['n_trials']} trials, {doc['n_failed']} failed, "
+        f"tracked >= 95 % in {_pct(doc['tracked_95_all'])} of the trials\n",
+        "| trajectory | L0 [m] | ok/n | tracked >= 95 % | e_t SLAM [%] | e_t projected [%] "
+        "| paper SLAM / projected | e_R projected | e_θz projected [rad] | paper e_R / e_θz projected |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in doc["cells"]:
+        paper = c.get("paper") or {}
+        out.append(
+            f"| {c['trajectory']} | {c['length']:.2f} | {c['n_trials'] - c['n_failed']}/{c['n_trials']} "
+            f"| {_pct(c['tracked_95'])} | {_stat(c.get('e_t_slam'))} | {_stat(c.get('e_t_projected'))} "
+            f"| {paper.get('e_t_slam', '—')} / {paper.get('e_t_projected', '—')} "
+            f"| {_stat(c.get('e_R_projected'))} | {_stat(c.get('e_tz_projected'))} "
+            f"| {paper.get('e_R_projected', '—')} / {paper.get('e_tz_projected', '—')} |"
+        )
+    out += [
+        "",
+        "| trial | camera | status | e_t SLAM [%] | e_t proj. [%] | e_R SLAM / proj. "
+        "| e_θz SLAM / proj. [rad] | tracked | scale [m/unit] | scale from | est. [s] | reason / warnings |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in doc["trials"]:
+
+        def f(k: str, r: dict[str, Any] = r) -> str:
+            return "—" if r.get(k) is None else f"{r[k]:.3g}"
+
+        note = r.get("reason") or "; ".join(r.get("warnings") or [])
+        out.append(
+            f"| {r['trial']} | {r['camera'] or '—'} | {r['status']} | {f('e_t_slam')} | {f('e_t_projected')} "
+            f"| {f('e_R_slam')} / {f('e_R_projected')} | {f('e_tz_slam')} / {f('e_tz_projected')} "
+            f"| {_pct(r.get('tracked_fraction'))} | {f('scale')} | {r.get('scale_source') or '—'} "
+            f"| {f('estimate_s')} | {note.replace('|', '/')[:160]} |"
+        )
+    return "\n".join(out) + "\n"
+
+
+def _pct(v: float | None) -> str:
+    return "—" if v is None else f"{100 * v:.0f} %"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--study", required=True, choices=STUDIES)
@@ -335,9 +385,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reuse-raw", type=Path, default=None, help="another study folder's raw/ to link from")
     ap.add_argument("--no-report", action="store_true", help="skip the report stage")
+    ap.add_argument("--markdown", type=Path, default=None, help="also write the tables as Markdown here")
+    ap.add_argument(
+        "--from-json", type=Path, default=None, help="only turn an earlier run's JSON into --markdown tables"
+    )
     a = ap.parse_args(argv)
-    doc = run_study(a.study, a.backend, a.out, a.only, a.jobs, a.seed, a.reuse_raw, not a.no_report)
-    print(json.dumps(doc, indent=1, default=str))
+    if a.from_json is not None:
+        doc = json.loads(a.from_json.read_text(encoding="utf-8"))
+    else:
+        doc = run_study(a.study, a.backend, a.out, a.only, a.jobs, a.seed, a.reuse_raw, not a.no_report)
+        print(json.dumps(doc, indent=1, default=str))
+    if a.markdown is not None:
+        a.markdown.write_text(markdown(doc), encoding="utf-8")
     return 0
 
 
