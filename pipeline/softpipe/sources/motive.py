@@ -375,6 +375,38 @@ def _col(table: pa.Table, j: int) -> NDArray[np.float64]:
     return np.asarray(table.column(f"c{j}").to_numpy(), dtype=np.float64)
 
 
+def _all_finite(columns: list[NDArray[np.float64]]) -> NDArray[np.bool_]:
+    """(N,) True where every one of the (N,) columns is finite (an empty cell is NaN)."""
+    ok = np.isfinite(columns[0])
+    for values in columns[1:]:
+        ok &= np.isfinite(values)
+    return ok
+
+
+def _any_finite(columns: list[NDArray[np.float64]]) -> NDArray[np.bool_]:
+    """(N,) True where at least one of the (N,) columns is finite."""
+    some = np.isfinite(columns[0])
+    for values in columns[1:]:
+        some |= np.isfinite(values)
+    return some
+
+
+def _infer_unit_from_table(
+    table: pa.Table, assets: list[_Asset], rigid_names: set[str]
+) -> tuple[str, float, str]:
+    """:func:`_infer_unit` on the (N, 3) file-unit positions of every asset in ``table``."""
+    positions: list[NDArray[np.float64]] = []
+    owned: dict[str, list[NDArray[np.float64]]] = {}
+    for x in assets:
+        pos = np.column_stack([_col(table, x.columns[("Position", ax)]) for ax in "XYZ"])
+        positions.append(pos)
+        owner = _body_prefix(x.name, x.kind, rigid_names) if x.kind != _RIGID_BODY else None
+        if owner is not None:
+            owned.setdefault(owner, []).append(pos)
+    groups = [np.stack(v, axis=1) for v in owned.values() if len(v) > 1]
+    return _infer_unit(groups, positions)
+
+
 def _infer_unit(
     rigid_markers: list[NDArray[np.float64]], positions: list[NDArray[np.float64]]
 ) -> tuple[str, float, str]:
@@ -602,39 +634,6 @@ def read_motive_csv(path: Path | str) -> MocapData:
     t_ns = np.rint(frames * (1e9 / frame_rate)).astype(np.int64)
 
     rigid_names = {x.name for x in rigid}
-    rb_marker_pos: dict[str, list[NDArray[np.float64]]] = {}
-    raw_positions: list[NDArray[np.float64]] = []
-    raw_markers: list[tuple[_Asset, NDArray[np.float64], NDArray[np.float64] | None]] = []
-    for x in assets:
-        if x.kind == _RIGID_BODY:
-            continue
-        pos = np.column_stack([_col(table, x.columns[("Position", ax)]) for ax in "XYZ"])
-        quality_col = x.columns.get(("Marker Quality", ""))
-        quality = _col(table, quality_col) if quality_col is not None else None
-        raw_markers.append((x, pos, quality))
-        raw_positions.append(pos)
-        owner = _body_prefix(x.name, x.kind, rigid_names)
-        if owner is not None and owner in rigid_names:
-            rb_marker_pos.setdefault(owner, []).append(pos)
-    raw_rigid: list[tuple[_Asset, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]] = []
-    for x in rigid:
-        # One (N, 7) array per body filled column by column (file units for now): fewer full-size
-        # copies than stacking position and rotation blocks first.
-        pose_raw = np.empty((n, 7))
-        for c, ax in enumerate("XYZ"):
-            pose_raw[:, c] = _col(table, x.columns[("Position", ax)])
-        if rotation_type == "Quaternion":
-            for c, ax in zip((4, 5, 6, 3), "XYZW", strict=True):
-                pose_raw[:, c] = _col(table, x.columns[("Rotation", ax)])
-            rot = pose_raw[:, 3:]
-        else:
-            rot = np.column_stack([_col(table, x.columns[("Rotation", ax)]) for ax in "XYZ"])
-            pose_raw[:, 3:] = np.nan
-        err_col = next((x.columns[(q, "")] for q in _ERROR_QUANTITIES if (q, "") in x.columns), None)
-        err = _col(table, err_col) if err_col is not None else None
-        raw_rigid.append((x, pose_raw, rot, err))
-        raw_positions.append(pose_raw[:, :3])
-
     declared_unit = header.get("Length Units", "")
     if declared_unit:
         if declared_unit.lower() not in LENGTH_UNITS:
@@ -646,39 +645,46 @@ def read_motive_csv(path: Path | str) -> MocapData:
         unit, scale = LENGTH_UNITS[declared_unit.lower()]
         unit_source: Literal["header", "inferred"] = "header"
     else:
-        groups = [np.stack(v, axis=1) for v in rb_marker_pos.values() if len(v) > 1]
-        unit, scale, note = _infer_unit(groups, raw_positions)
+        unit, scale, note = _infer_unit_from_table(table, assets, rigid_names)
         warnings.append(note)
         unit_source = "inferred"
 
+    # Everything below works on whole contiguous (N,) columns: per-column ufuncs are several times
+    # cheaper than row-wise reductions over (N, 7) blocks, and each value is copied once into the
+    # (N, 7) pose block it ends up in.
     bodies: dict[str, BodyTrack] = {}
-    for x, pose, rot, err in raw_rigid:
-        if scale != 1.0:
-            pose[:, :3] *= scale
-        if rotation_type == "Quaternion":
-            finite = np.isfinite(pose)
-        else:
-            finite = np.concatenate([np.isfinite(pose[:, :3]), np.isfinite(rot)], axis=1)
-        present = np.asarray(finite.all(axis=1), dtype=np.bool_)
-        if not present.all():
-            partial = ~present & finite.any(axis=1)
+    rot_axes = "XYZW" if rotation_type == "Quaternion" else "XYZ"
+    for x in rigid:
+        pos_cols = [_col(table, x.columns[("Position", ax)]) for ax in "XYZ"]
+        rot_cols = {ax: _col(table, x.columns[("Rotation", ax)]) for ax in rot_axes}
+        cells = [*pos_cols, *rot_cols.values()]
+        present = _all_finite(cells)
+        all_present = bool(present.all())
+        if not all_present:
+            partial = ~present & _any_finite(cells)
             if np.any(partial):
                 warnings.append(
                     f"rigid body '{x.name}': {int(partial.sum())} row(s) with some pose cells empty "
                     "treated as untracked"
                 )
-        if rotation_type != "Quaternion":
-            axis_index = {"X": 0, "Y": 1, "Z": 2}
-            angles = rot[present][:, [axis_index[c] for c in rotation_type]]
-            if angles.size:
+        pose = np.empty((n, 7))
+        for c, values in enumerate(pos_cols):
+            np.multiply(values, scale, out=pose[:, c])
+        if rotation_type == "Quaternion":
+            for c, ax in zip((3, 4, 5, 6), "WXYZ", strict=True):
+                pose[:, c] = rot_cols[ax]
+        else:
+            pose[:, 3:] = np.nan
+            if np.any(present):
+                angles = np.column_stack([rot_cols[ax][present] for ax in rotation_type])
                 pose[present, 3:] = Rotation.from_euler(rotation_type, angles, degrees=True).as_quat()[
                     :, [3, 0, 1, 2]
                 ]
-        if not present.all():
-            pose[~present] = np.nan
         norm = np.sqrt(np.einsum("ij,ij->i", pose[:, 3:], pose[:, 3:]))
         with np.errstate(invalid="ignore"):
             off = np.abs(norm - 1.0) > 1e-3  # False for NaN rows
+        if not all_present:
+            off &= present  # a partly filled row is untracked, whatever its rotation cells hold
         if np.any(off):
             k = int(np.flatnonzero(off)[0])
             raise _err(
@@ -686,25 +692,36 @@ def read_motive_csv(path: Path | str) -> MocapData:
                 f"line {data_line + k}",
                 f"rigid body '{x.name}' quaternion has norm {norm[k]:.6g}; expected a unit quaternion",
             )
+        err_col = next((x.columns[(q, "")] for q in _ERROR_QUANTITIES if (q, "") in x.columns), None)
         mme = None
-        if err is not None and np.any(np.isfinite(err)):
-            mme = err * scale
+        if err_col is not None:
+            err = _col(table, err_col)
+            if np.any(np.isfinite(err)):
+                mme = err * scale if scale != 1.0 else err
+        # BodyTrack sets every column of the rows with valid == False to NaN (in its own copy), so the
+        # untracked rows are not blanked here a second time.
         bodies[x.name] = BodyTrack(
             name=x.name, t_ns=t_ns, pose=pose, valid=present, kind="rigid_body", mean_marker_error_m=mme
         )
     markers: dict[str, MarkerTrack] = {}
-    for x, pos, quality in raw_markers:
+    for x in assets:
+        if x.kind == _RIGID_BODY:
+            continue
         kind: MarkerKind = "rigid_body_marker" if x.kind == _RB_MARKER else "marker"
         key = x.name if x.name not in markers else f"{x.name} ({kind})"
-        mpresent = np.asarray(np.isfinite(pos).all(axis=1), dtype=np.bool_)
+        pos_cols = [_col(table, x.columns[("Position", ax)]) for ax in "XYZ"]
+        position = np.empty((n, 3))
+        for c, values in enumerate(pos_cols):
+            np.multiply(values, scale, out=position[:, c])
+        quality_col = x.columns.get(("Marker Quality", ""))
         markers[key] = MarkerTrack(
             name=x.name,
             t_ns=t_ns,
-            position=pos * scale,
-            valid=mpresent,
+            position=position,
+            valid=_all_finite(pos_cols),
             kind=kind,
             body=_body_prefix(x.name, x.kind, rigid_names),
-            quality=quality,
+            quality=_col(table, quality_col) if quality_col is not None else None,
         )
 
     start_raw = header.get("Capture Start Time", "")
