@@ -47,6 +47,9 @@ DEFAULTS: dict[str, Any] = {
     "global_ba_iterations": 50,
     "log_level": 2,  # COLMAP (glog) messages below this level are dropped: 0 info, 1 warning, 2 error
     "min_model_size": 5,
+    # Smallest triangulation angle (deg) of the initial pair. COLMAP's 16 deg refuses a tip camera's
+    # short calibration move (a few cm at half a metre: 5-10 deg); 4 deg still gives stable depth.
+    "init_min_tri_angle": 4.0,
 }
 
 
@@ -163,6 +166,7 @@ class ColmapBackend:
             opts.num_threads = int(p["num_threads"])
             opts.random_seed = int(p["seed"])
             opts.min_model_size = int(p["min_model_size"])
+            opts.mapper.init_min_tri_angle = float(p["init_min_tri_angle"])
             # The intrinsics are calibrated: keep them fixed rather than let SfM re-estimate them.
             opts.ba_refine_focal_length = False
             opts.ba_refine_principal_point = False
