@@ -264,6 +264,59 @@ def test_spreadsheet_resave_quoted_and_padded(tmp_path: Path) -> None:
     np.testing.assert_array_equal(a.bodies["b"].valid, b.bodies["b"].valid)
 
 
+def test_quotes_below_the_header_scan(tmp_path: Path) -> None:
+    # Quotes that first appear far below the header (a hand-edited cell, a quoted untyped column) are
+    # read exactly as an unquoted file: the quote-free first pass fails and the block is re-read.
+    path = write_motive_csv(tmp_path / "a.csv", {"b": make_body("b", n=60)})
+    rows = raw_rows(path)
+    plain = read_motive_csv(path)
+    quoted_rows = [list(r) for r in rows]
+    k = 7 + 40  # data row 40, well below the lines read for the header
+    quoted_rows[k][3] = '"' + quoted_rows[k][3] + '"'
+    text = "".join(",".join(r) + "\r\n" for r in quoted_rows)
+    (tmp_path / "q.csv").write_text(text, encoding="utf-8")
+    data = read_motive_csv(tmp_path / "q.csv")
+    np.testing.assert_array_equal(data.bodies["b"].pose, plain.bodies["b"].pose)
+    # An untyped column whose late cell holds a quoted comma: the field count only fits with quoting.
+    for i, r in enumerate(rows):
+        if i >= 2:
+            r.append("Notes" if i == 6 else ("a, b" if i == k else ""))
+    with (tmp_path / "n.csv").open("w", newline="") as fh:
+        csv.writer(fh, lineterminator="\r\n").writerows(rows)
+    data = read_motive_csv(tmp_path / "n.csv")
+    np.testing.assert_array_equal(data.bodies["b"].pose, plain.bodies["b"].pose)
+    assert any("'Notes'" in w for w in data.warnings)
+
+
+def test_plain_block_parsed_once_without_quote_handling(
+    good_csv: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import pyarrow.csv as pacsv
+
+    calls: list[object] = []
+    real = pacsv.read_csv
+
+    def spy(*args: object, **kwargs: object) -> object:
+        calls.append(kwargs["parse_options"].quote_char)  # type: ignore[attr-defined]
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pacsv, "read_csv", spy)
+    read_motive_csv(good_csv)
+    assert calls == [False]
+    calls.clear()
+    # A quote among the lines read for the header: one pass, with quote handling.
+    edit(good_csv, "\n3,", '\n"3",')
+    assert len(read_motive_csv(good_csv).bodies["b"]) == 10
+    assert calls == ['"']
+    calls.clear()
+    # A bad quoted cell far below: the quote-free pass fails, the quoted pass names its line.
+    long_csv = write_motive_csv(good_csv.parent / "long.csv", {"b": make_body("b", n=60, gaps=False)})
+    edit(long_csv, "\n40,", '\n"40x",')
+    with pytest.raises(MotiveCSVError, match=r"line 48, column 1: found '40x'; expected an integer"):
+        read_motive_csv(long_csv)
+    assert calls == [False, '"']
+
+
 @pytest.mark.parametrize("encoding", ["utf-8-sig", "cp1252"])
 def test_name_encodings(tmp_path: Path, encoding: str) -> None:
     path = write_motive_csv(tmp_path / "a.csv", {"Körper": make_body("Körper", n=5, gaps=False)})

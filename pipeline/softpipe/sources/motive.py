@@ -81,10 +81,10 @@ def _err(path: Path, where: str, msg: str) -> MotiveCSVError:
     return MotiveCSVError(f"{path}{':' + where if where else ''}: {msg}")
 
 
-def _read_head(path: Path) -> tuple[list[list[str]], list[int], list[int], str]:
+def _read_head(path: Path) -> tuple[list[list[str]], list[int], list[int], str, bytes]:
     """The first rows as CSV cells, the 1-based line each row ends on, the byte offset after each
-    line, and the text encoding. Rows and lines differ only when a quoted cell (Take Notes) holds
-    line breaks."""
+    line, the text encoding and the raw bytes of those lines. Rows and lines differ only when a
+    quoted cell (Take Notes) holds line breaks."""
     raw = bytearray()
     offsets: list[int] = []
     with path.open("rb") as fh:
@@ -107,7 +107,7 @@ def _read_head(path: Path) -> tuple[list[list[str]], list[int], list[int], str]:
     for r in reader:
         rows.append([c.strip() for c in r])
         row_end.append(reader.line_num)
-    return rows, row_end, offsets, encoding
+    return rows, row_end, offsets, encoding, bytes(raw)
 
 
 def _legacy_version(rows: list[list[str]]) -> str | None:
@@ -318,7 +318,15 @@ def _read_block(
     time_col: int,
     encoding: str,
     first_data_line: int,
+    quoted: bool = True,
 ) -> pa.Table:
+    """The numeric block from byte ``offset`` on, as a table of columns ``c<j>`` (j: 0-based file column).
+
+    Only the Frame (int64), Time and ``include`` (float64) columns are converted; empty cells are
+    nulls. ``quoted=False`` says the header rows hold no quote character: the block is then first
+    tokenised without quote handling (about a tenth cheaper), and parsed again with it when that
+    fails, so a quoted cell anywhere still gives the same table or the same error.
+    """
     names = [f"c{j}" for j in range(width)]
     types: dict[str, pa.DataType] = {names[j]: pa.float64() for j in include}
     types[names[frame_col]] = pa.int64()
@@ -332,19 +340,28 @@ def _read_block(
     read_opts = pacsv.ReadOptions(
         column_names=names, encoding="utf8" if encoding.startswith("utf") else encoding
     )
-    parse_opts = pacsv.ParseOptions(invalid_row_handler=on_invalid)
     keep = [names[j] for j in [frame_col, time_col, *include]]
     conv_opts = pacsv.ConvertOptions(column_types=types, include_columns=keep)
     table: pa.Table | None = None
     failure = ""
-    with pa.memory_map(str(path)) as source:
-        source.seek(offset)
-        try:
-            table = pacsv.read_csv(
-                source, read_options=read_opts, parse_options=parse_opts, convert_options=conv_opts
-            )
-        except pa.ArrowInvalid as err:
-            failure = str(err)
+    # Without quote handling a quoted number cannot convert to a number and a quoted comma or line
+    # break changes the row's field count: either way the attempt fails and is redone with quoting.
+    for quote_char in [False, '"'] if not quoted else ['"']:
+        bad_rows.clear()
+        parse_opts = pacsv.ParseOptions(
+            quote_char=quote_char, double_quote=quote_char is not False, invalid_row_handler=on_invalid
+        )
+        table, failure = None, ""
+        with pa.memory_map(str(path)) as source:
+            source.seek(offset)
+            try:
+                table = pacsv.read_csv(
+                    source, read_options=read_opts, parse_options=parse_opts, convert_options=conv_opts
+                )
+            except pa.ArrowInvalid as err:
+                failure = str(err)
+        if table is not None and not bad_rows:
+            break
     if bad_rows:
         expected, actual, text = bad_rows[0]
         line = _locate_line(path, encoding, first_data_line, text, None, None)
@@ -477,7 +494,7 @@ def read_motive_csv(path: Path | str) -> MocapData:
     path = Path(path)
     if not path.is_file():
         raise _err(path, "", "file not found; expected a Motive CSV export")
-    rows, row_end, offsets, encoding = _read_head(path)
+    rows, row_end, offsets, encoding, head_bytes = _read_head(path)
     if not rows or not any(rows[0]):
         raise _err(path, "line 1", "file is empty; expected a Motive CSV export")
     legacy = _legacy_version(rows)
@@ -553,7 +570,10 @@ def read_motive_csv(path: Path | str) -> MocapData:
 
     include = sorted({j for x in assets for j in x.columns.values()})
     offset = offsets[axis_line - 1]
-    table = _read_block(path, offset, width, include, 0, 1, encoding, data_line)
+    # A quote in the column rows or the first data rows (a spreadsheet re-save) means the block needs
+    # quote handling; the Take Notes cell of line 1 does not count.
+    quoted = b'"' in head_bytes[offsets[line0 - 2] :]
+    table = _read_block(path, offset, width, include, 0, 1, encoding, data_line, quoted)
     n = table.num_rows
     if n == 0:
         raise _err(
