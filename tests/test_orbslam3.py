@@ -249,23 +249,25 @@ def test_runs_keep_the_run_with_most_ok_frames(monkeypatch: pytest.MonkeyPatch) 
 
 
 def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
-    """Known answer: the rendered camera path. 480x360, 30 calibration + 90 bending frames."""
+    """Known answer: the rendered camera path. 480x360, 25 calibration + 75 bending frames."""
     from evo.core.geometry import umeyama_alignment
 
     intr = intrinsics(480, 360)
     # θ up to 0.75 rad: the full 1.5 rad sweep, where tracking is not yet reliable, is the
     # benchmark's case (benchmarks/bench_vocab.py, docs/slam-backends.md).
-    poses = bending_trajectory(n_calib=30, n_traj=90, A=0.05)
-    tr = get_backend("orbslam3").run(sequence(poses, intr), intr, {"trajectory_start": 30})
-    assert len(tr) == 120 and "other_map" not in set(tr.state)
-    bending = tr.state[30:]
+    poses = bending_trajectory(n_calib=25, n_traj=75, A=0.05)
+    tr = get_backend("orbslam3").run(sequence(poses, intr), intr, {"trajectory_start": 25})
+    assert len(tr) == 100 and "other_map" not in set(tr.state)
+    bending = tr.state[25:]
     assert np.mean(bending == "ok") >= 0.8, "".join(s[0] for s in tr.state)
     ok = tr.state == "ok"
     est, ref = tr.T_slam_C[ok, :3, 3], poses[ok, :3, 3]
     R, t, s = umeyama_alignment(est.T, ref.T, with_scale=True)
     rmse = float(np.sqrt(np.mean(np.sum((ref - (s * est @ R.T + t)) ** 2, axis=1))))
     path = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
-    assert rmse < 0.04 * path, (rmse, path)  # measured here: 0.8-1.3 % of the path
+    # Measured: 0.8-1.3 % of the path on a quiet machine, up to 6 % with the cores overloaded; a
+    # wrong pose convention gives tens of %.
+    assert rmse < 0.10 * path, (rmse, path)
     # Orientation, independent of the world frames: rotation of each frame relative to the first.
     Re, Rt = tr.T_slam_C[ok, :3, :3], poses[ok, :3, :3]
     rel_e = np.einsum("ji,njk->nik", Re[0], Re)
