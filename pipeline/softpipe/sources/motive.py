@@ -673,6 +673,9 @@ def read_motive_csv(path: Path | str) -> MocapData:
     # cheaper than row-wise reductions over (N, 7) blocks, and each value is copied once into the
     # (N, 7) pose block it ends up in.
     bodies: dict[str, BodyTrack] = {}
+    # One (N, 7) work block serves body after body, as BodyTrack keeps a copy of what it is given:
+    # fresh multi-MB blocks cost page faults, a large share of the post-parse time on a loaded machine.
+    pose_buf: NDArray[np.float64] | None = None
     rot_axes = "XYZW" if rotation_type == "Quaternion" else "XYZ"
     for x in rigid:
         pos_cols = [_col(table, x.columns[("Position", ax)]) for ax in "XYZ"]
@@ -687,7 +690,7 @@ def read_motive_csv(path: Path | str) -> MocapData:
                     f"rigid body '{x.name}': {int(partial.sum())} row(s) with some pose cells empty "
                     "treated as untracked"
                 )
-        pose = np.empty((n, 7))
+        pose = pose_buf = np.empty((n, 7)) if pose_buf is None else pose_buf
         for c, values in enumerate(pos_cols):
             np.multiply(values, scale, out=pose[:, c])
         if rotation_type == "Quaternion":
@@ -717,24 +720,28 @@ def read_motive_csv(path: Path | str) -> MocapData:
         if err_col is not None:
             err = _col(table, err_col)
             if np.any(np.isfinite(err)):
-                mme = err * scale if scale != 1.0 else err
+                mme = np.multiply(err, scale, out=err) if err.flags.writeable else err * scale
         # BodyTrack sets every column of the rows with valid == False to NaN (in its own copy), so the
         # untracked rows are not blanked here a second time.
-        bodies[x.name] = BodyTrack(
+        track = BodyTrack(
             name=x.name, t_ns=t_ns, pose=pose, valid=present, kind="rigid_body", mean_marker_error_m=mme
         )
+        if np.may_share_memory(track.pose, pose):
+            pose_buf = None  # the track holds the block itself: the next body needs a new one
+        bodies[x.name] = track
     markers: dict[str, MarkerTrack] = {}
+    position_buf: NDArray[np.float64] | None = None  # reused like pose_buf
     for x in assets:
         if x.kind == _RIGID_BODY:
             continue
         kind: MarkerKind = "rigid_body_marker" if x.kind == _RB_MARKER else "marker"
         key = x.name if x.name not in markers else f"{x.name} ({kind})"
         pos_cols = [_col(table, x.columns[("Position", ax)]) for ax in "XYZ"]
-        position = np.empty((n, 3))
+        position = position_buf = np.empty((n, 3)) if position_buf is None else position_buf
         for c, values in enumerate(pos_cols):
             np.multiply(values, scale, out=position[:, c])
         quality_col = x.columns.get(("Marker Quality", ""))
-        markers[key] = MarkerTrack(
+        marker = MarkerTrack(
             name=x.name,
             t_ns=t_ns,
             position=position,
@@ -743,6 +750,9 @@ def read_motive_csv(path: Path | str) -> MocapData:
             body=_body_prefix(x.name, x.kind, rigid_names),
             quality=_col(table, quality_col) if quality_col is not None else None,
         )
+        if np.may_share_memory(marker.position, position):
+            position_buf = None
+        markers[key] = marker
 
     start_raw = header.get("Capture Start Time", "")
     start_time = parse_start_time(start_raw) if start_raw else None
