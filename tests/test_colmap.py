@@ -89,3 +89,14 @@ def test_too_many_distortion_terms() -> None:
     bad = type(intr)(intr.width, intr.height, intr.K, np.r_[np.zeros(8), 0.1, 0, 0, 0])
     with pytest.raises(ArgumentError, match="COLMAP takes at most 8"):
         ColmapBackend().run([], bad, {})
+
+
+def test_fisheye_camera_is_accepted_and_featureless_frames_are_lost() -> None:
+    from .test_orbslam3 import FisheyeIntr
+
+    base = intrinsics(64, 48)
+    fish = FisheyeIntr(64, 48, base.K, np.array([0.01, 0.0, 0.0, 0.0]))
+    frames = [(i, np.full((48, 64), 128, np.uint8)) for i in range(3)]
+    tr = ColmapBackend().run(frames, fish, {"global_ba": False})
+    assert tr.state.tolist() == ["lost"] * 3 and tr.info["kept_model"] == -1
+    assert tr.info["camera_model"] == "OPENCV_FISHEYE"

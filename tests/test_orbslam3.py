@@ -278,3 +278,21 @@ def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
     assert turned.max() > 30  # the camera did rotate
     assert ang.max() < 3.0, ang.max()
     assert tr.info["timings"]["frames_per_s"] > 0 and tr.keyframe is not None and tr.keyframe.sum() >= 3
+
+
+@dataclass(frozen=True, eq=False)
+class FisheyeIntr(Intr):
+    model: str = "equidistant"
+
+
+def test_fisheye_intrinsics_give_a_kannala_brandt_camera() -> None:
+    base = intrinsics(320, 240)
+    fish = FisheyeIntr(320, 240, base.K, np.array([0.01, -0.002, 0.0003, -0.00004]))
+    text = O.settings_yaml(320, 240, fish.K, fish.dist, O.DEFAULTS, "equidistant")
+    assert 'Camera.type: "KannalaBrandt8"' in text and "Camera.k4: -4e-05" in text and "Camera.p1" not in text
+    tr = O.OrbSlam3Backend().run([], fish, {})
+    assert "Fisheye" in tr.info["log_tail"]  # ORB-SLAM3 reports the camera model it built
+    with pytest.raises(ArgumentError, match="5 coefficients for the equidistant model; expected 4"):
+        O.OrbSlam3Backend().run([], FisheyeIntr(320, 240, base.K, np.zeros(5)), {})
+    with pytest.raises(ArgumentError, match=r"intrinsics\.model: found 'omni'"):
+        O.OrbSlam3Backend().run([], FisheyeIntr(320, 240, base.K, np.zeros(4), "omni"), {})

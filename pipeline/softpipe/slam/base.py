@@ -169,6 +169,21 @@ def check_intrinsics(intrinsics: object) -> tuple[int, int, NDArray[np.float64],
     return width, height, K, dist
 
 
+#: Distortion models the backends understand (``Intrinsics.model``; absent means radtan).
+DISTORTION_MODELS: tuple[str, ...] = ("radtan", "equidistant")
+
+
+def distortion_model(intrinsics: object) -> str:
+    """``intrinsics.model`` ("radtan" when the object has none), validated against the dist size."""
+    model = str(getattr(intrinsics, "model", "radtan"))
+    if model not in DISTORTION_MODELS:
+        raise ArgumentError(f"intrinsics.model: found {model!r}; expected one of {list(DISTORTION_MODELS)}")
+    n = np.asarray(getattr(intrinsics, "dist", ())).size
+    if model == "equidistant" and n != 4:
+        raise ArgumentError(f"intrinsics.dist: {n} coefficients for the equidistant model; expected 4")
+    return model
+
+
 def check_params(backend: str, params: Mapping[str, Any], defaults: Mapping[str, Any]) -> dict[str, Any]:
     """Merge ``params`` over ``defaults``; an unknown key raises ConfigError naming it."""
     from softpipe.errors import ConfigError

@@ -28,6 +28,7 @@ from softpipe.slam.base import (
     IntrinsicsLike,
     check_intrinsics,
     check_params,
+    distortion_model,
     empty_poses,
     to_gray,
 )
@@ -84,8 +85,10 @@ class ColmapBackend:
             )
         width, height, K, dist = check_intrinsics(intrinsics)
         d = np.zeros(4)
-        d[: min(4, dist.size)] = dist[:4]
-        if dist.size > 4 and np.any(dist[4:] != 0):
+        if distortion_model(intrinsics) == "equidistant":
+            model = "OPENCV_FISHEYE"  # fx fy cx cy k1 k2 k3 k4, the model of cv2.fisheye
+            d = dist[:4].copy()
+        elif dist.size > 4 and np.any(dist[4:] != 0):
             # COLMAP's OPENCV model has k1 k2 p1 p2; FULL_OPENCV adds k3..k6.
             model = "FULL_OPENCV"
             d = np.zeros(8)
@@ -97,6 +100,7 @@ class ColmapBackend:
                 )
         else:
             model = "OPENCV"
+            d[: min(4, dist.size)] = dist[:4]
         cam_params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], *d.tolist()]
         timings: dict[str, float] = {}
         saved_level = pycolmap.logging.minloglevel
@@ -177,11 +181,16 @@ class ColmapBackend:
             t0 = time.perf_counter()
             models = pycolmap.incremental_mapping(db, images, out, options=opts)
             timings["map_s"] = time.perf_counter() - t0
-            return self._assemble(frame, models, p, timings, pycolmap)
+            return self._assemble(frame, models, p, timings, pycolmap, model)
 
     def _assemble(
-        self, frame: NDArray[np.int64], models: Mapping[int, Any], p: dict[str, Any],
-        timings: dict[str, float], pycolmap: Any,
+        self,
+        frame: NDArray[np.int64],
+        models: Mapping[int, Any],
+        p: dict[str, Any],
+        timings: dict[str, float],
+        pycolmap: Any,
+        camera_model: str = "",
     ) -> CameraTrack:  # fmt: skip
         n = frame.size
         pos = {int(f): j for j, f in enumerate(frame)}
@@ -236,5 +245,6 @@ class ColmapBackend:
             "resets": 0,
             "maps": [{"model": mid, "frames": len(imgs)} for mid, imgs in sorted(reg.items())],
             "kept_model": kept,
+            "camera_model": camera_model,
         }
         return CameraTrack(NAME, frame, T, state, points, map_id, map_points, np.zeros(n, bool), info)

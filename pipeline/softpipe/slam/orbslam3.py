@@ -61,6 +61,7 @@ from softpipe.slam.base import (
     IntrinsicsLike,
     check_intrinsics,
     check_params,
+    distortion_model,
     empty_poses,
     to_gray,
 )
@@ -106,14 +107,7 @@ def _real(x: object) -> str:
     return repr(float(x))  # type: ignore[arg-type]
 
 
-def settings_yaml(
-    width: int, height: int, K: NDArray[np.float64], dist: NDArray[np.float64], p: Mapping[str, Any]
-) -> str:
-    """ORB-SLAM3 settings (OpenCV YAML 1.0, ``Camera.*`` keys) for a pinhole radial-tangential camera.
-
-    ``dist`` holds OpenCV's ``(k1, k2, p1, p2[, k3])``; higher-order terms are refused because
-    ORB-SLAM3's pinhole model has no place for them.
-    """
+def _radtan_lines(dist: NDArray[np.float64]) -> list[str]:
     d = np.zeros(5)
     if dist.size > 5 and np.any(dist[5:] != 0):
         raise ArgumentError(
@@ -121,18 +115,35 @@ def settings_yaml(
             "model takes k1, k2, p1, p2, k3 only"
         )
     d[: min(5, dist.size)] = dist[:5]
+    return [f"Camera.{name}: {_real(v)}" for name, v in zip(("k1", "k2", "p1", "p2", "k3"), d, strict=True)]
+
+
+def settings_yaml(
+    width: int,
+    height: int,
+    K: NDArray[np.float64],
+    dist: NDArray[np.float64],
+    p: Mapping[str, Any],
+    model: str = "radtan",
+) -> str:
+    """ORB-SLAM3 settings (OpenCV YAML 1.0, ``Camera.*`` keys).
+
+    ``model`` "radtan": ORB-SLAM3's ``PinHole`` camera, ``dist`` = OpenCV's ``(k1, k2, p1, p2[, k3])``
+    (higher-order terms are refused: the pinhole model has no place for them). "equidistant":
+    ORB-SLAM3's ``KannalaBrandt8`` fisheye camera, ``dist`` = ``(k1, k2, k3, k4)`` of cv2.fisheye.
+    """
+    if model == "equidistant":
+        camera = ['Camera.type: "KannalaBrandt8"', *(f"Camera.k{i + 1}: {_real(dist[i])}" for i in range(4))]
+    else:
+        camera = ['Camera.type: "PinHole"', *_radtan_lines(dist)]
     lines = [
         "%YAML:1.0",
-        'Camera.type: "PinHole"',
+        camera[0],
         f"Camera.fx: {_real(K[0, 0])}",
         f"Camera.fy: {_real(K[1, 1])}",
         f"Camera.cx: {_real(K[0, 2])}",
         f"Camera.cy: {_real(K[1, 2])}",
-        f"Camera.k1: {_real(d[0])}",
-        f"Camera.k2: {_real(d[1])}",
-        f"Camera.p1: {_real(d[2])}",
-        f"Camera.p2: {_real(d[3])}",
-        f"Camera.k3: {_real(d[4])}",
+        *camera[1:],
         f"Camera.width: {int(width)}",
         f"Camera.height: {int(height)}",
         f"Camera.fps: {_real(p['fps'])}",
@@ -270,13 +281,15 @@ class OrbSlam3Backend:
         """
         p = _check(check_params(NAME, params, DEFAULTS))
         width, height, K, dist = check_intrinsics(intrinsics)
+        model = distortion_model(intrinsics)
+        settings_text = settings_yaml(width, height, K, dist, p, model)
         runs = int(p["runs"])
         source: Iterable[tuple[int, NDArray[np.uint8]]] = (
             (int(i), to_gray(NAME, int(i), img, width, height)) for i, img in frames
         )
         if runs > 1:
             source = list(source)
-        results = [self._run_once(source, width, height, K, dist, p) for _ in range(runs)]
+        results = [self._run_once(source, width, height, settings_text, p) for _ in range(runs)]
         fractions = [float(np.mean(r.state == "ok")) if len(r) else 0.0 for r in results]
         best = max(
             range(runs),
@@ -308,8 +321,7 @@ class OrbSlam3Backend:
         frames: Iterable[tuple[int, NDArray[np.uint8]]],
         width: int,
         height: int,
-        K: NDArray[np.float64],
-        dist: NDArray[np.float64],
+        settings_text: str,
         p: dict[str, Any],
     ) -> CameraTrack:
         import pyorbslam3
@@ -327,7 +339,7 @@ class OrbSlam3Backend:
         with tempfile.TemporaryDirectory(prefix="softpipe-orbslam3-") as tmp_name:
             tmp = Path(tmp_name)
             settings = tmp / "settings.yaml"
-            settings.write_text(settings_yaml(width, height, K, dist, p))
+            settings.write_text(settings_text)
             log = tmp / "orbslam3.log"
             with _stdout_to(log), log.open("r", errors="replace") as reader:
                 t0 = time.perf_counter()
@@ -404,7 +416,7 @@ class OrbSlam3Backend:
             timings,
             log_tail,
             p,
-            settings_text=settings_yaml(width, height, K, dist, p),
+            settings_text=settings_text,
         )
 
     def _assemble(
