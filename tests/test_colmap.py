@@ -17,6 +17,7 @@ from softpipe.slam.colmap import DEFAULTS, ColmapBackend  # noqa: E402
 from .test_orbslam3 import bending_trajectory, intrinsics, sequence  # noqa: E402
 
 
+@pytest.mark.slow
 def test_reconstructs_a_tiny_bending_sequence() -> None:
     """Known answer: 20 rendered frames at 320x240 (lateral move, then bending), camera path."""
     from evo.core.geometry import umeyama_alignment

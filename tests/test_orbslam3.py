@@ -248,6 +248,7 @@ def test_runs_keep_the_run_with_most_ok_frames(monkeypatch: pytest.MonkeyPatch) 
     assert tr.info["runs"]["tracked_fraction_spread"] == 0.5
 
 
+@pytest.mark.slow
 def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
     """Known answer: the rendered camera path. 480x360, 25 calibration + 75 bending frames."""
     from evo.core.geometry import umeyama_alignment
@@ -296,3 +297,25 @@ def test_fisheye_intrinsics_give_a_kannala_brandt_camera() -> None:
         O.OrbSlam3Backend().run([], FisheyeIntr(320, 240, base.K, np.zeros(5)), {})
     with pytest.raises(ArgumentError, match=r"intrinsics\.model: found 'omni'"):
         O.OrbSlam3Backend().run([], FisheyeIntr(320, 240, base.K, np.zeros(4), "omni"), {})
+
+
+def test_map_events_open_segments() -> None:
+    # Printed at start-up, before any frame: map 0 is the first segment.
+    seg, ev = O.map_events(
+        "Initialization of Atlas from scratch \nCreation of new map with id: 0\n", 0, 0, False
+    )
+    assert seg == 0 and [e["segment"] for e in ev] == [0]
+    text = (
+        "Fail to track local map!\nSYSTEM-> Reseting active map in monocular case\n"
+        "LM: Active map reset recieved\n"
+    )
+    seg, ev = O.map_events(text, 41, seg, True)
+    assert seg == 1 and ev == [
+        {"frame": 41, "event": "SYSTEM-> Reseting active map in monocular case", "segment": 1}
+    ]
+    text = "Creation of new map with id: 1\nCreation of new map with last KF id: 12\n"
+    seg, ev = O.map_events(text, 90, seg, True)
+    assert seg == 2 and len(ev) == 1
+    seg, ev = O.map_events("Change to map with id: 0\n", 120, seg, True)  # a merge: recorded only
+    assert seg == 2 and ev[0]["event"] == "Change to map with id: 0"
+    assert O.map_events("Relocalized!!\n", 130, seg, True) == (2, [])

@@ -101,6 +101,23 @@ _CHANGE_MAP = re.compile(r"Change to map with id: *(\d+)")
 _RESET = re.compile(r"Reseting active map|System Reseting")
 
 
+def map_events(text: str, frame: int, segment: int, started: bool) -> tuple[int, list[dict[str, Any]]]:
+    """Atlas events in ORB-SLAM3's output ``text`` printed while tracking ``frame``.
+
+    A new map or a reset of the active one (once frames have been fed, ``started``) opens a new
+    map segment: the poses after it are in a new world frame. A map merge (``Change to map``) is
+    recorded but opens none. Returns the segment the frame belongs to and the events.
+    """
+    events = []
+    for line in text.splitlines():
+        new = bool(_NEW_MAP.search(line) or _RESET.search(line))
+        if new or _CHANGE_MAP.search(line):
+            if new and started:
+                segment += 1
+            events.append({"frame": frame, "event": line.strip(), "segment": segment})
+    return segment, events
+
+
 def _real(x: object) -> str:
     """A float that OpenCV's YAML reader takes as real: ``repr`` always has a '.' or an exponent
     (``0`` would be read as an integer and refused by ORB-SLAM3's ``Camera.k1`` check)."""
@@ -368,12 +385,8 @@ class OrbSlam3Backend:
                             if wait > 0:
                                 time.sleep(wait)
                         res = slam.track_monocular(gray, i / fps)
-                        for line in reader.read().splitlines():
-                            m_new, m_chg = _NEW_MAP.search(line), _CHANGE_MAP.search(line)
-                            if m_new or m_chg or _RESET.search(line):
-                                if states and (m_new or _RESET.search(line)):
-                                    seg += 1  # a new world frame starts with this frame
-                                events.append({"frame": i, "event": line.strip(), "segment": seg})
+                        seg, new_events = map_events(reader.read(), i, seg, started=bool(states))
+                        events.extend(new_events)
                         state = _STATE.get(res.state.name, "lost")
                         idx.append(i)
                         states.append(state)
