@@ -59,6 +59,7 @@ _UNIT_WORDS = {short: word.capitalize() for word, (short, _) in LENGTH_UNITS.ite
 
 _KNOWN_VERSIONS = ("1.2", "1.21", "1.22", "1.23", "1.24")
 _HEADER_SCAN_LINES = 24
+_BLOCK_ROWS = 16384  # rows per cache-sized block (16384 x 7 float64 = 0.9 MB) when building pose arrays
 _RIGID_BODY = "Rigid Body"
 _RB_MARKER = "Rigid Body Marker"
 _MARKER = "Marker"
@@ -400,14 +401,6 @@ def _all_finite(columns: list[NDArray[np.float64]]) -> NDArray[np.bool_]:
     return ok
 
 
-def _any_finite(columns: list[NDArray[np.float64]]) -> NDArray[np.bool_]:
-    """(N,) True where at least one of the (N,) columns is finite."""
-    some = np.isfinite(columns[0])
-    for values in columns[1:]:
-        some |= np.isfinite(values)
-    return some
-
-
 def _infer_unit_from_table(
     table: pa.Table, assets: list[_Asset], rigid_names: set[str]
 ) -> tuple[str, float, str]:
@@ -680,30 +673,45 @@ def read_motive_csv(path: Path | str) -> MocapData:
     for x in rigid:
         pos_cols = [_col(table, x.columns[("Position", ax)]) for ax in "XYZ"]
         rot_cols = {ax: _col(table, x.columns[("Rotation", ax)]) for ax in rot_axes}
-        cells = [*pos_cols, *rot_cols.values()]
-        present = _all_finite(cells)
+        finite = [np.isfinite(values) for values in (*pos_cols, *rot_cols.values())]
+        present = finite[0].copy()
+        for flags in finite[1:]:
+            present &= flags
         all_present = bool(present.all())
         if not all_present:
-            partial = ~present & _any_finite(cells)
+            partial = finite[0].copy()  # rows with at least one pose cell filled ...
+            for flags in finite[1:]:
+                partial |= flags
+            partial &= ~present  # ... but not all of them
             if np.any(partial):
                 warnings.append(
                     f"rigid body '{x.name}': {int(partial.sum())} row(s) with some pose cells empty "
                     "treated as untracked"
                 )
         pose = pose_buf = np.empty((n, 7)) if pose_buf is None else pose_buf
-        for c, values in enumerate(pos_cols):
-            np.multiply(values, scale, out=pose[:, c])
-        if rotation_type == "Quaternion":
-            for c, ax in zip((3, 4, 5, 6), "WXYZ", strict=True):
-                pose[:, c] = rot_cols[ax]
-        else:
+        quaternion = rotation_type == "Quaternion"
+        rot_in_pose = [rot_cols[ax] for ax in "WXYZ"] if quaternion else []
+        norm = np.empty(n)  # |q|, squared until the square root below
+        # Row blocks that stay in cache: filling the whole (N, 7) block one column at a time would
+        # stream every cache line of it through memory seven times.
+        for lo in range(0, n, _BLOCK_ROWS):
+            hi = min(n, lo + _BLOCK_ROWS)
+            block = pose[lo:hi]
+            for c, values in enumerate(pos_cols):
+                np.multiply(values[lo:hi], scale, out=block[:, c])
+            for c, values in enumerate(rot_in_pose, start=3):
+                block[:, c] = values[lo:hi]
+            if quaternion:
+                np.einsum("ij,ij->i", block[:, 3:], block[:, 3:], out=norm[lo:hi])
+        if not quaternion:
             pose[:, 3:] = np.nan
             if np.any(present):
                 angles = np.column_stack([rot_cols[ax][present] for ax in rotation_type])
                 pose[present, 3:] = Rotation.from_euler(rotation_type, angles, degrees=True).as_quat()[
                     :, [3, 0, 1, 2]
                 ]
-        norm = np.sqrt(np.einsum("ij,ij->i", pose[:, 3:], pose[:, 3:]))
+            np.einsum("ij,ij->i", pose[:, 3:], pose[:, 3:], out=norm)
+        np.sqrt(norm, out=norm)
         with np.errstate(invalid="ignore"):
             off = np.abs(norm - 1.0) > 1e-3  # False for NaN rows
         if not all_present:
