@@ -22,6 +22,7 @@ from softpipe.kinematics import segment_transform
 
 ROOM_HALF = np.array([0.45, 0.40, 0.0])  # half extents x, y of the room, m
 ROOM_Z = (-0.40, 0.55)  # back and front wall, m (camera looks along +z at the start)
+TEXEL_M = 0.0012  # m per texture pixel on the walls
 PHOTOS = ("astronaut", "coffee", "immunohistochemistry", "rocket", "brick", "gravel")
 
 
@@ -70,7 +71,7 @@ def render(T_W_C: NDArray[np.float64], intr: Intr) -> NDArray[np.uint8]:
         t = np.stack([(c - o[ax]) / rays[:, ax] for ax, c, _, _ in walls])  # (6, h * w)
     t[~(t > 0)] = np.inf
     which = np.argmin(t, axis=0)
-    texel = 0.0012  # m per texture pixel
+    texel = TEXEL_M
     out = np.zeros(h * w, np.uint8)
     tex = _textures()
     for j, (_, _, ti, (a1, a2)) in enumerate(walls):
