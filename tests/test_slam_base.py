@@ -125,3 +125,19 @@ def test_to_gray() -> None:
         to_gray("b", 3, bgr, 6, 4)
     with pytest.raises(ArgumentError, match="dtype float64"):
         to_gray("b", 3, np.zeros((4, 5)), 5, 4)
+
+
+def test_real_intrinsics_class_is_accepted() -> None:
+    from softpipe.slam.base import distortion_model
+    from softpipe.sources.intrinsics import read_intrinsics
+
+    from .conftest import REPO
+
+    path = REPO / "datasets" / "raw" / "demo" / "intrinsics.yaml"
+    if not path.is_file():
+        pytest.skip(f"{path} not found")
+    intr = read_intrinsics(path)
+    w, h, K, dist = check_intrinsics(intr)
+    assert np.array_equal(dist, np.ravel(intr.dist))
+    assert (w, h) == (intr.width, intr.height) and np.array_equal(K, intr.K)
+    assert distortion_model(intr) == intr.model

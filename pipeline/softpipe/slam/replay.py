@@ -101,6 +101,7 @@ class ReplayBackend:
             "version": "softpipe replay",
             "settings": {k: (None if k == "frame_t_ns" else v) for k, v in p.items()}
             | {"trajectory": str(path)},
+            "vocabulary": None,
             "trajectory": str(path),
             "trajectory_poses": int(t_pose.size),
             "tolerance_s": tol_s,
