@@ -216,6 +216,44 @@ def test_write_read_roundtrip_euler(tmp_path: Path, order: str) -> None:
     assert rotation_angle(np.swapaxes(Ra, 1, 2) @ Rb).max() < 1e-5
 
 
+@pytest.mark.parametrize("rotation_type", ["Quaternion", "ZYX"])
+def test_row_blocks_match_an_independent_reading(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rotation_type: str
+) -> None:
+    from softpipe.sources import motive
+
+    bodies = {"a": make_body("a", seed=3), "b": make_body("b", seed=4)}
+    path = write_motive_csv(tmp_path / "t.csv", bodies, length_unit="mm", rotation_type=rotation_type)
+    whole = read_motive_csv(path)
+    monkeypatch.setattr(motive, "_BLOCK_ROWS", 7)  # 50 rows: 8 blocks, the last one short
+    blocked = read_motive_csv(path)
+    rows = raw_rows(path)
+    for name in bodies:
+        got = blocked.bodies[name]
+        np.testing.assert_array_equal(got.pose, whole.bodies[name].pose)
+        np.testing.assert_array_equal(got.valid, bodies[name].valid)
+        # The cells through float(): the same doubles, in metres, NaN where the cell is empty.
+        cols = {
+            (rows[5][j], rows[6][j]): j
+            for j in range(2, len(rows[3]))
+            if rows[3][j] == name and rows[5][j] in ("Position", "Rotation")
+        }
+        cells = np.array([[float(r[j]) if r[j] else np.nan for j in range(len(r))] for r in rows[7:]])
+        position = cells[:, [cols[("Position", ax)] for ax in "XYZ"]] * 1e-3
+        np.testing.assert_array_equal(got.pose[:, :3], position)
+        if rotation_type == "Quaternion":
+            q = cells[:, [cols[("Rotation", ax)] for ax in "WXYZ"]]
+            q /= np.linalg.norm(q, axis=1, keepdims=True) * np.where(q[:, :1] < 0, -1.0, 1.0)
+            np.testing.assert_allclose(got.pose[:, 3:], q, rtol=0, atol=1e-15)
+    if rotation_type == "Quaternion":
+        # A bad quaternion in a later block is reported on its own line.
+        rows[7 + 30][2:6] = ["0", "0", "0", "0.5"]
+        with path.open("w", newline="") as fh:
+            csv.writer(fh, lineterminator="\r\n").writerows(rows)
+        with pytest.raises(MotiveCSVError, match=r"line 38: rigid body 'a' quaternion has norm 0\.5"):
+            read_motive_csv(path)
+
+
 def test_euler_column_order_follows_motive_axes(tmp_path: Path) -> None:
     # A 90 degree turn about Y only, in ZYX order, must land in the Y column, not in the first column.
     t = np.array([0], dtype=np.int64)
