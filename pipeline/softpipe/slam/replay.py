@@ -97,7 +97,7 @@ class ReplayBackend:
             T[hit] = np.asarray(traj.T)[nearest[hit]]
             state[hit] = "ok"
         matched = state == "ok"
-        info = {
+        info: dict[str, Any] = {
             "version": "softpipe replay",
             "settings": {k: (None if k == "frame_t_ns" else v) for k, v in p.items()}
             | {"trajectory": str(path)},
