@@ -338,8 +338,14 @@ def _read_block(
         bad_rows.append((row.expected_columns, row.actual_columns, row.text))
         return "skip"
 
+    # Column names given (no header row to read, no type inference: every converted column has its
+    # type). Blocks of 1 MiB (pyarrow's default, kept explicit) measured cheapest on the benchmark file:
+    # 4 MiB and 16 MiB blocks cost more CPU and parallelise worse, 256 KiB blocks cost more CPU.
     read_opts = pacsv.ReadOptions(
-        column_names=names, encoding="utf8" if encoding.startswith("utf") else encoding
+        column_names=names,
+        encoding="utf8" if encoding.startswith("utf") else encoding,
+        use_threads=True,
+        block_size=1 << 20,
     )
     keep = [names[j] for j in [frame_col, time_col, *include]]
     conv_opts = pacsv.ConvertOptions(column_types=types, include_columns=keep)
