@@ -339,8 +339,8 @@ def _read_block(
         return "skip"
 
     # Column names given (no header row to read, no type inference: every converted column has its
-    # type). Blocks of 1 MiB (pyarrow's default, kept explicit) measured cheapest on the benchmark file:
-    # 4 MiB and 16 MiB blocks cost more CPU and parallelise worse, 256 KiB blocks cost more CPU.
+    # type). Blocks of 1 MiB (pyarrow's default, kept explicit) were among the fastest on the benchmark
+    # file on a loaded 2-core machine: 256 KiB took more wall time, 4 MiB about the same, 16 MiB more CPU.
     read_opts = pacsv.ReadOptions(
         column_names=names,
         encoding="utf8" if encoding.startswith("utf") else encoding,
