@@ -668,14 +668,15 @@ def read_motive_csv(path: Path | str) -> MocapData:
         warnings.append(note)
         unit_source = "inferred"
 
-    # Everything below works on whole contiguous (N,) columns: per-column ufuncs are several times
-    # cheaper than row-wise reductions over (N, 7) blocks, and each value is copied once into the
-    # (N, 7) pose block it ends up in.
+    # Everything below works on contiguous (N,) columns: per-column ufuncs are several times cheaper
+    # than row-wise reductions over (N, 7) blocks, and each value is copied once into the (N, 7) pose
+    # block it ends up in.
     bodies: dict[str, BodyTrack] = {}
     # One (N, 7) work block serves body after body, as BodyTrack keeps a copy of what it is given:
     # fresh multi-MB blocks cost page faults, a large share of the post-parse time on a loaded machine.
     pose_buf: NDArray[np.float64] | None = None
-    rot_axes = "XYZW" if rotation_type == "Quaternion" else "XYZ"
+    quaternion = rotation_type == "Quaternion"
+    rot_axes = "XYZW" if quaternion else "XYZ"
     for x in rigid:
         pos_cols = [_col(table, x.columns[("Position", ax)]) for ax in "XYZ"]
         rot_cols = {ax: _col(table, x.columns[("Rotation", ax)]) for ax in rot_axes}
@@ -695,7 +696,6 @@ def read_motive_csv(path: Path | str) -> MocapData:
                     "treated as untracked"
                 )
         pose = pose_buf = np.empty((n, 7)) if pose_buf is None else pose_buf
-        quaternion = rotation_type == "Quaternion"
         rot_in_pose = [rot_cols[ax] for ax in "WXYZ"] if quaternion else []
         norm = np.empty(n)  # |q|, squared until the square root below
         # Row blocks that stay in cache: filling the whole (N, 7) block one column at a time would
