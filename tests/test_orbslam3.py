@@ -320,3 +320,39 @@ def test_map_events_open_segments() -> None:
     seg, ev = O.map_events("Change to map with id: 0\n", 120, seg, True)  # a merge: recorded only
     assert seg == 2 and ev[0]["event"] == "Change to map with id: 0"
     assert O.map_events("Relocalized!!\n", 130, seg, True) == (2, [])
+
+
+def test_initial_keyframe_pose_is_recovered_from_the_keyframe_export() -> None:
+    """The initialisation's reference frame gets the export's pose, moved into the tracker frame."""
+    from scipy.spatial.transform import Rotation
+
+    from softpipe.slam.orbslam3 import OrbSlam3Backend
+
+    rng = np.random.default_rng(4)
+    n, fps = 12, 30.0
+    frame = np.arange(n, dtype=np.int64)
+    truth = np.tile(np.eye(4), (n, 1, 1))
+    truth[:, :3, 3] = np.c_[np.linspace(0, 1, n), 0.1 * np.sin(frame), 0.05 * frame]
+    truth[:, :3, :3] = Rotation.from_rotvec(0.05 * rng.normal(size=(n, 3))).as_matrix()
+    state = np.array(["not_initialized"] * 4 + ["ok"] * (n - 4))
+    T = truth.copy()
+    T[:4] = np.nan
+    segment = np.where(state == "ok", 0, -1)
+    kf = np.array([0, 4, 6, 9, 11])
+    # the export is the same map in another similarity frame
+    s, R, t = 2.5, Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix(), np.array([1.0, 2.0, 3.0])
+    T_kf = truth[kf].copy()
+    T_kf[:, :3, 3] = (s * (R @ truth[kf, :3, 3].T)).T + t
+    T_kf[:, :3, :3] = R @ truth[kf, :3, :3]
+    got = OrbSlam3Backend._initial_keyframe(frame, state, T, segment, segment == 0, 0, kf / fps, T_kf, fps)
+    assert got is not None
+    j, pose = got
+    assert j == 0
+    np.testing.assert_allclose(pose, truth[0], atol=1e-9)
+    # an export that does not agree with the tracked keyframes (another map) is not used
+    T_bad = T_kf.copy()
+    T_bad[1:, :3, 3] += rng.normal(scale=5.0, size=(4, 3))
+    assert (
+        OrbSlam3Backend._initial_keyframe(frame, state, T, segment, segment == 0, 0, kf / fps, T_bad, fps)
+        is None
+    )

@@ -414,7 +414,7 @@ class OrbSlam3Backend:
                     slam.save_keyframe_trajectory_euroc(str(kf_export))
                 log_tail = (text + reader.read())[-4000:]
             t_exp, T_exp = _read_euroc(export)
-            t_kf, _ = _read_euroc(kf_export)
+            t_kf, T_kf = _read_euroc(kf_export)
         return self._assemble(
             np.asarray(idx, np.int64),
             states,
@@ -425,6 +425,7 @@ class OrbSlam3Backend:
             t_exp,
             T_exp,
             t_kf,
+            T_kf,
             events,
             timings,
             log_tail,
@@ -443,6 +444,7 @@ class OrbSlam3Backend:
         t_exp: NDArray[np.float64],
         T_exp: NDArray[np.float64],
         t_kf: NDArray[np.float64],
+        T_kf: NDArray[np.float64],
         events: list[dict[str, Any]],
         timings: dict[str, float],
         log_tail: str,
@@ -499,12 +501,21 @@ class OrbSlam3Backend:
                     "sim3_scale": s,
                     "tracker_vs_refined_rms": float(np.sqrt(np.mean(resid**2))),
                 }
+        initial_kf = self._initial_keyframe(frame, state, T, segment, in_map, kept, t_kf, T_kf, fps)
+        if initial_kf is not None:
+            j, pose = initial_kf
+            state[j], T[j] = "ok", pose
+            segment = segment.copy()
+            segment[j] = kept
+            in_map = segment == kept
+            other = other & ~in_map
         keyframe = np.zeros(n, bool)
         if t_kf.size and n:
             kf = np.rint(t_kf * fps).astype(np.int64)
             keyframe = np.isin(frame, kf) & in_map
         map_id = np.where(in_map | other, segment, -1)
         info = {
+            "initial_keyframe_frame": None if initial_kf is None else int(frame[initial_kf[0]]),
             "version": _version(),
             "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in p.items()},
             "settings_yaml": settings_text,
@@ -524,6 +535,55 @@ class OrbSlam3Backend:
         return CameraTrack(
             NAME, frame, T, state, np.asarray(points, np.int64), map_id, map_points, keyframe, info
         )
+
+    @staticmethod
+    def _initial_keyframe(
+        frame: NDArray[np.int64],
+        state: NDArray[np.str_],
+        T: NDArray[np.float64],
+        segment: NDArray[np.int64],
+        in_map: NDArray[np.bool_],
+        kept: int,
+        t_kf: NDArray[np.float64],
+        T_kf: NDArray[np.float64],
+        fps: float,
+    ) -> tuple[int, NDArray[np.float64]] | None:
+        """The reference frame of the monocular initialisation, with its pose, or None.
+
+        ORB-SLAM3 initialises from two frames: the reference frame (the first keyframe, placed at
+        the map origin) and the frame where parallax sufficed. The tracker reports the reference
+        frame, and every frame up to the second, as not initialised, although the map holds the
+        reference frame's pose. That pose matters: it is often the start of the calibration move,
+        whose known length sets the metric scale. It is taken from the keyframe export, moved into
+        the tracker's frame by the similarity that maps the export's other keyframes onto their
+        tracked poses, and kept only when those keyframes agree (the export is the kept map).
+        """
+        if kept < 0 or t_kf.size < 4 or not in_map.any():
+            return None
+        f_kf = np.rint(t_kf * fps).astype(np.int64)
+        first_posed = int(frame[np.flatnonzero(in_map)[0]])
+        pos = np.clip(np.searchsorted(frame, f_kf), 0, len(frame) - 1)
+        present = frame[pos] == f_kf
+        early = present & (f_kf < first_posed)
+        if not early.any():
+            return None
+        i0 = int(np.flatnonzero(early)[0])
+        j = int(pos[i0])
+        if state[j] != "not_initialized":
+            return None
+        common = present & in_map[pos] & np.isfinite(T[pos]).all(axis=(1, 2))
+        if common.sum() < 3:
+            return None
+        src, dst = T_kf[common, :3, 3], T[pos[common], :3, 3]
+        s, R, t = _umeyama(src, dst)
+        resid = np.linalg.norm((s * (R @ src.T)).T + t - dst, axis=1)
+        spread = float(np.linalg.norm(dst - dst.mean(axis=0), axis=1).max())
+        if not (spread > 0 and float(np.sqrt(np.mean(resid**2))) < 0.05 * spread):
+            return None
+        pose = np.eye(4)
+        pose[:3, :3] = R @ T_kf[i0, :3, :3]
+        pose[:3, 3] = s * (R @ T_kf[i0, :3, 3]) + t
+        return j, pose
 
 
 def _version() -> str:

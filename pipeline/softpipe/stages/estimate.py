@@ -58,6 +58,13 @@ class EstimateParams(BaseModel):
         description="auto scale: use the calibration baseline only when SLAM tracks the move from at most "
         "this many frames after its first frame",
     )
+    calibration_window: int = Field(
+        1,
+        ge=1,
+        le=30,
+        description="tracked frames fitted at each end of the calibration move (1: the end poses themselves; "
+        "more: a robust line through them, for a move that is still moving at its ends)",
+    )
     projection_method: Literal["batched", "scipy"] = "batched"
     isolate_backend: bool = Field(
         True, description="run each camera's SLAM in a child process so a native crash fails only that trial"
@@ -292,7 +299,11 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         if use_calib:
             assert calib is not None and calib.baseline_m is not None
             scale, diag = align.scale_from_baseline(
-                T_slam, calib.first_frame, calib.last_frame, calib.baseline_m
+                T_slam,
+                calib.first_frame,
+                calib.last_frame,
+                calib.baseline_m,
+                window=params.calibration_window,
             )
             source = "calibration"
         else:
