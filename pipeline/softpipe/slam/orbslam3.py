@@ -425,12 +425,12 @@ class OrbSlam3Backend:
             t_exp,
             T_exp,
             t_kf,
-            T_kf,
             events,
             timings,
             log_tail,
             p,
             settings_text=settings_text,
+            T_kf=T_kf,
         )
 
     def _assemble(
@@ -444,12 +444,12 @@ class OrbSlam3Backend:
         t_exp: NDArray[np.float64],
         T_exp: NDArray[np.float64],
         t_kf: NDArray[np.float64],
-        T_kf: NDArray[np.float64],
         events: list[dict[str, Any]],
         timings: dict[str, float],
         log_tail: str,
         p: dict[str, Any],
         settings_text: str,
+        T_kf: NDArray[np.float64] | None = None,
     ) -> CameraTrack:
         n = len(frame)
         fps = float(p["fps"])
@@ -501,7 +501,11 @@ class OrbSlam3Backend:
                     "sim3_scale": s,
                     "tracker_vs_refined_rms": float(np.sqrt(np.mean(resid**2))),
                 }
-        initial_kf = self._initial_keyframe(frame, state, T, segment, in_map, kept, t_kf, T_kf, fps)
+        initial_kf = (
+            None
+            if T_kf is None
+            else self._initial_keyframe(frame, state, T, segment, in_map, kept, t_kf, T_kf, fps)
+        )
         if initial_kf is not None:
             j, pose = initial_kf
             state[j], T[j] = "ok", pose
