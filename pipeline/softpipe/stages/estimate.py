@@ -101,11 +101,16 @@ def _read_ingest(interim_dir: Path) -> tuple[dict[str, Any], Path]:
     return doc, trial_dir
 
 
-def _backend_params(params: EstimateParams, camera: str, t_camera_ns: NDArray[np.int64]) -> dict[str, Any]:
-    """The backend's parameter group; for replay, the camera's trajectory file and frame times.
+def _backend_params(
+    params: EstimateParams, camera: str, t_camera_ns: NDArray[np.int64], t0_frame: int, fps: float
+) -> dict[str, Any]:
+    """The backend's parameter group, completed with what the trial knows.
 
-    A replayed trajectory file is stamped on the camera clock (video PTS or the timestamps file),
-    as an external SLAM run on the same video writes it.
+    ORB-SLAM3 and COLMAP keep the map holding the trajectory start (``trajectory_start`` = t0)
+    and ORB-SLAM3 spaces keyframes by the camera rate (``fps``, from the video's timestamps);
+    both are filled in unless params.yaml sets them. A replayed trajectory file is stamped on the
+    camera clock (video PTS or the timestamps file), as an external SLAM run on the same video
+    writes it.
     """
     if params.backend == "replay":
         if camera not in params.replay:
@@ -118,7 +123,11 @@ def _backend_params(params: EstimateParams, camera: str, t_camera_ns: NDArray[np
             "trajectory": str(path if path.is_absolute() else Path.cwd() / path),
             "frame_t_ns": [int(t) for t in t_camera_ns],
         }
-    return dict(getattr(params, params.backend))
+    group = dict(getattr(params, params.backend))
+    group.setdefault("trajectory_start", int(t0_frame))
+    if params.backend == "orbslam3":
+        group.setdefault("fps", float(fps))
+    return group
 
 
 def _track_in_child(backend: str, video: str, intrinsics: Any, backend_params: dict[str, Any]) -> Any:
@@ -158,6 +167,14 @@ def _run_backend(
                         f"backend {backend!r} crashed (the native library ended its process) {crashes} "
                         f"time(s) on {video.name}; rerun the trial, or try another backend"
                     ) from None
+
+
+def _fps(vindex: Any) -> float:
+    """The camera rate (Hz) from the median frame period of the video's timestamps."""
+    period = float(getattr(vindex, "frame_period_ns", 0.0) or 0.0)
+    if period > 0:
+        return 1e9 / period
+    return float(getattr(vindex, "nominal_fps", None) or 30.0)
 
 
 def _proximal_q(
@@ -240,11 +257,12 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         intr, note = fit_to_video(read_intrinsics(files.intrinsics), vindex.width, vindex.height)
         if note:
             warnings.append(f"camera {cam.name}: {note}")
+        t0 = cam.calibration.last_frame + 1 if cam.calibration is not None else 0
         track = _run_backend(
             params.backend,
             files.video,
             intr,
-            _backend_params(params, cam.name, fdf["t_camera_ns"].to_numpy()),
+            _backend_params(params, cam.name, fdf["t_camera_ns"].to_numpy(), t0, _fps(vindex)),
             isolate=params.isolate_backend,
             retries=params.crash_retries,
         )
@@ -253,7 +271,6 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 f"camera {cam.name}: backend {params.backend!r} returned {len(track)} frames, "
                 f"the video index has {len(fdf)}"
             )
-        t0 = cam.calibration.last_frame + 1 if cam.calibration is not None else 0
         if t0 >= len(track):
             raise TrialError(
                 f"{trial.yaml_path}: cameras[{ci}].calibration.last_frame = {t0 - 1} leaves no trajectory "
