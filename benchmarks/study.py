@@ -227,6 +227,24 @@ def cell_table(
     return sorted(cells, key=lambda c: (c["trajectory"], c["length"]))
 
 
+def rows_from_records(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Records back into the report's summary-row shape (``tag:<key>`` columns) for aggregate_rows."""
+    return [
+        {**{k: v for k, v in r.items() if k != "tags"}, **{f"tag:{k}": v for k, v in r["tags"].items()}}
+        for r in records
+    ]
+
+
+def tracked_cells(records: list[dict[str, Any]], paper: dict[tuple[str, float], Any]) -> list[dict[str, Any]]:
+    """The cells over only the trials whose every camera tracked >= 95 % of its frames.
+
+    Separates what the projection does with a SLAM track that held from how often the track held.
+    """
+    good = tracked_per_trial(records)
+    kept = [r for r in records if good[r["trial"]]]
+    return cell_table(rows_from_records(kept), kept, paper) if kept else []
+
+
 def _outcomes(outs: list[TrialOutcome], wanted: set[str]) -> dict[str, Any]:
     mine = [o for o in outs if o.trial in wanted]
     return {
@@ -304,6 +322,7 @@ def run_study(
         "n_failed": len({r["trial"] for r in records if r["status"] != "ok"}),
         "tracked_95_all": _tracked_all(records),
         "cells": cell_table(rows, records, paper),
+        "cells_tracked_95": tracked_cells(records, paper),
         "trials": records,
         "timings_s": timings,
         "machine": {"cpus": os.cpu_count()},
@@ -336,12 +355,25 @@ def markdown(doc: dict[str, Any]) -> str:
     """The cells (Tables II/III style, with the paper's means) and the per-trial rows as Markdown."""
     out = [
         f"{doc['study']}, {doc['backend']}: {doc['n_trials']} trials, {doc['n_failed']} failed, "
-        f"tracked >= 95 % in {_pct(doc['tracked_95_all'])} of the trials\n",
+        f"tracked >= 95 % in {_pct(doc['tracked_95_all'])} of the trials",
+        "",
+        *_cells_markdown(doc["cells"]),
+    ]
+    paper = PAPER_LAB if doc["study"] == "paper-lab" else PAPER_SIM if doc["study"] == "paper-sim" else {}
+    tracked = tracked_cells(doc["trials"], paper)
+    if tracked:
+        out += ["", "Only the trials tracked >= 95 %:", "", *_cells_markdown(tracked)]
+    out += ["", *_trials_markdown(doc)]
+    return "\n".join(out) + "\n"
+
+
+def _cells_markdown(cells: list[dict[str, Any]]) -> list[str]:
+    out = [
         "| trajectory | L0 [m] | ok/n | tracked >= 95 % | e_t SLAM [%] | e_t projected [%] "
         "| paper SLAM / projected | e_R projected | e_θz projected [rad] | paper e_R / e_θz projected |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for c in doc["cells"]:
+    for c in cells:
         paper = c.get("paper") or {}
         out.append(
             f"| {c['trajectory']} | {c['length']:.2f} | {c['n_trials'] - c['n_failed']}/{c['n_trials']} "
@@ -350,8 +382,11 @@ def markdown(doc: dict[str, Any]) -> str:
             f"| {_stat(c.get('e_R_projected'))} | {_stat(c.get('e_tz_projected'))} "
             f"| {paper.get('e_R_projected', '—')} / {paper.get('e_tz_projected', '—')} |"
         )
-    out += [
-        "",
+    return out
+
+
+def _trials_markdown(doc: dict[str, Any]) -> list[str]:
+    out = [
         "| trial | camera | status | e_t SLAM [%] | e_t proj. [%] | e_R SLAM / proj. "
         "| e_θz SLAM / proj. [rad] | tracked | scale [m/unit] | scale from | est. [s] | reason / warnings |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -368,7 +403,7 @@ def markdown(doc: dict[str, Any]) -> str:
             f"| {_pct(r.get('tracked_fraction'))} | {f('scale')} | {r.get('scale_source') or '—'} "
             f"| {f('estimate_s')} | {note.replace('|', '/')[:160]} |"
         )
-    return "\n".join(out) + "\n"
+    return out
 
 
 def _pct(v: float | None) -> str:

@@ -144,3 +144,19 @@ def test_cell_of_only_failed_trials_is_listed(fake_study: tuple[list[Any], Path,
     assert cells == [
         {"trajectory": "traj1", "length": 0.15, "n_rows": 0, "n_trials": 1, "n_failed": 1, "tracked_95": 0.0}
     ]
+
+
+def test_tracked_cells_and_markdown(fake_study: tuple[list[Any], Path, Path, Path]) -> None:
+    plans, interim, processed, trials = fake_study
+    records, rows = study.trial_records(plans, interim, processed, trials)
+    cells = {(c["trajectory"], c["length"]): c for c in study.tracked_cells(records, study.PAPER_SIM)}
+    # Only poses 0 and 1 of traj1/0.15 tracked >= 95 %: projected e_t 1 and 2 %.
+    c = cells[("traj1", 0.15)]
+    assert (c["n_trials"], c["n_failed"], c["tracked_95"]) == (2, 0, 1.0)
+    assert c["e_t_projected"]["mean"] == 1.5 and c["e_t_projected"]["max"] == 2.0
+    doc = {"study": "paper-sim", "backend": "orbslam3", "n_trials": 5, "n_failed": 1, "tracked_95_all": 0.6}
+    text = study.markdown(
+        doc | {"cells": study.cell_table(rows, records, study.PAPER_SIM), "trials": records}
+    )
+    assert "| traj1 | 0.15 | 3/4 | 50 % | 6 ± 1 (5, 7) | 2 ± 1 (1, 3) | 9 / 0.4 |" in text
+    assert "Only the trials tracked >= 95 %:" in text
