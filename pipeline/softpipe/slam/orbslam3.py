@@ -269,6 +269,46 @@ def _umeyama(
     return s, R, mu_d - s * R @ mu_s
 
 
+def _survives(export: Any, path: Path, timeout_s: float = 30.0) -> bool:
+    """Run one of ORB-SLAM3's trajectory exports in a forked child; False if it crashed.
+
+    ORB-SLAM3's ``SaveTrajectoryEuRoC`` dereferences keyframes of other or erased maps and ends
+    the process with a segmentation fault on some runs (seen deterministically on 1080p trials
+    with map resets). The exports only refine poses the tracker already gave, so a crash must not
+    cost the run: the export runs in a fork (the SLAM threads are shut down by then), and a
+    failed export is simply not used.
+    """
+    if not hasattr(os, "fork"):  # pragma: no cover - not POSIX
+        export(str(path))
+        return True
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:  # child: export, then leave without running Python's exit handlers
+        code = 1
+        try:
+            export(str(path))
+            code = 0
+        finally:
+            os._exit(code)
+    # The export takes well under a second; a child stuck on a lock the fork copied is killed.
+    deadline = time.monotonic() + timeout_s
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        if time.monotonic() > deadline:
+            os.kill(pid, 9)
+            os.waitpid(pid, 0)
+            status = -1
+            break
+        time.sleep(0.01)
+    ok = status != -1 and os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
+    if not ok and path.exists():
+        path.unlink()  # a partial file from a crashed export
+    return ok
+
+
 def _read_euroc(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """ORB-SLAM3's EuRoC export: rows ``t_ns tx ty tz qx qy qz qw`` -> (t_s (n,), T (n, 4, 4))."""
     from scipy.spatial.transform import Rotation
@@ -409,9 +449,15 @@ class OrbSlam3Backend:
                     timings["shutdown_s"] = time.perf_counter() - t0
                 export = tmp / "trajectory_euroc.txt"
                 kf_export = tmp / "keyframes_euroc.txt"
-                if idx:
-                    slam.save_trajectory_euroc(str(export))
-                    slam.save_keyframe_trajectory_euroc(str(kf_export))
+                # ORB-SLAM3's exports dereference the first keyframe without checking that the
+                # map has one: a run that never initialised must not call them.
+                if idx and any(st in ("ok", "recently_lost", "lost") for st in states):
+                    crashed = [
+                        not _survives(slam.save_trajectory_euroc, export),
+                        not _survives(slam.save_keyframe_trajectory_euroc, kf_export),
+                    ]
+                    # counted with the timings so that estimate.json shows it
+                    timings["exports_crashed"] = float(sum(crashed))
                 log_tail = (text + reader.read())[-4000:]
             t_exp, T_exp = _read_euroc(export)
             t_kf, T_kf = _read_euroc(kf_export)
