@@ -51,6 +51,7 @@ class ReportParams(BaseModel):
     )
     snapshots: int = Field(4, ge=1, le=12, description="instants drawn in the 3-D shape figure")
     dpi: int = Field(80, ge=40, le=300)
+    jobs: int = Field(0, ge=0, le=64, description="processes drawing figures; 0: one per CPU")
 
 
 @dataclass(frozen=True)
@@ -377,10 +378,43 @@ def trial_figures(r: TrialResult, params: ReportParams) -> tuple[list[tuple[str,
     return figs, error_tables
 
 
-def _png_data_uri(fig: Any, dpi: int) -> str:
+def _png(fig: Any, dpi: int) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
-    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+    return buf.getvalue()
+
+
+def render_trial(r: TrialResult, params: ReportParams) -> tuple[list[tuple[str, bytes]], list[pd.DataFrame]]:
+    """One trial's figures as (caption, PNG bytes), and its per-frame error tables."""
+    import matplotlib.pyplot as plt
+
+    figs, error_tables = trial_figures(r, params)
+    out = []
+    for caption, fig in figs:
+        out.append((caption, _png(fig, params.dpi)))
+        plt.close(fig)
+    return out, error_tables
+
+
+def _render_all(
+    results: Sequence[TrialResult], params: ReportParams
+) -> list[tuple[list[tuple[str, bytes]], list[pd.DataFrame]]]:
+    """:func:`render_trial` for every trial, in ``params.jobs`` processes when there are several."""
+    import os
+
+    jobs = params.jobs or (os.cpu_count() or 1)
+    todo = [r for r in results if r.status == "ok"]
+    if jobs <= 1 or len(todo) < 4:
+        return [render_trial(r, params) for r in results]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawn, not fork: the parent has pyarrow's thread pools running
+    with ProcessPoolExecutor(
+        max_workers=min(jobs, len(todo)), mp_context=multiprocessing.get_context("spawn")
+    ) as ex:
+        futures = {r.name: ex.submit(render_trial, r, params) for r in todo}
+        return [futures[r.name].result() if r.name in futures else ([], []) for r in results]
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -389,7 +423,6 @@ def _png_data_uri(fig: Any, dpi: int) -> str:
 def run_report(trials_dir: Path, params: ReportParams, out_dir: Path) -> ReportResult:
     """Write index.html, report.pdf and the summary tables for every trial under ``trials_dir``."""
     import jinja2
-    import matplotlib.pyplot as plt
     from matplotlib.backends.backend_pdf import PdfPages
 
     start = time.perf_counter()
@@ -423,7 +456,9 @@ def run_report(trials_dir: Path, params: ReportParams, out_dir: Path) -> ReportR
             }
     written.append(write_json(out_dir / "summary.json", dvc_metrics))
 
-    # Figures: each one saved to PNG (HTML) and to a PDF page, then closed.
+    # Figures: drawn once each, to PNG, in worker processes (matplotlib is single-threaded and
+    # most of the stage's time); the HTML embeds the PNGs and the PDF pages show the same images.
+    rendered = _render_all(results, params)
     sections = []
     pdf_path = out_dir / "report.pdf"
     with atomic_path(pdf_path, suffix=".pdf") as pdf_tmp:
@@ -432,17 +467,17 @@ def run_report(trials_dir: Path, params: ReportParams, out_dir: Path) -> ReportR
             _pdf_table_pages(pdf, params.title, "Per trial and camera (Table IV style)", s_head, s_body)
             _pdf_table_pages(pdf, params.title, "Aggregates: mean ± std (min, max)", a_head, a_body)
         all_errors: list[pd.DataFrame] = []
-        for r in results:
-            figures = []
-            trial_figs, error_tables = trial_figures(r, params)
+        for r, (pngs, error_tables) in zip(results, rendered, strict=True):
             all_errors += error_tables
-            for caption, fig in trial_figs:
-                figures.append({"caption": caption, "src": _png_data_uri(fig, params.dpi)})
-                if pdf is not None:
-                    pdf.savefig(fig)
-                plt.close(fig)
-            if pdf is not None and r.status != "ok":
-                _pdf_text_page(pdf, f"{r.name}: FAILED", r.reason)
+            figures = [
+                {"caption": caption, "src": "data:image/png;base64," + base64.b64encode(png).decode("ascii")}
+                for caption, png in pngs
+            ]
+            if pdf is not None:
+                for caption, png in pngs:
+                    _pdf_image_page(pdf, png, caption, params.dpi)
+                if r.status != "ok":
+                    _pdf_text_page(pdf, f"{r.name}: FAILED", r.reason)
             sections.append(
                 {
                     "name": r.name,
@@ -528,6 +563,20 @@ def _pdf_table_pages(pdf: Any, title: str, subtitle: str, head: list[str], body:
         table.scale(1, 1.25)
         pdf.savefig(fig)
         plt.close(fig)
+
+
+def _pdf_image_page(pdf: Any, png: bytes, caption: str, dpi: int) -> None:
+    """A PDF page holding one rendered figure (the PNG embedded as is) and its caption."""
+    import matplotlib.image as mpimg
+    import matplotlib.pyplot as plt
+
+    img = mpimg.imread(io.BytesIO(png), format="png")
+    h, w = img.shape[:2]
+    fig = plt.figure(figsize=(w / dpi, h / dpi + 0.35), dpi=dpi)
+    fig.figimage(img, xo=0, yo=int(0.35 * dpi), origin="upper")
+    fig.text(0.01, 0.01, caption, fontsize=7, va="bottom")
+    pdf.savefig(fig, dpi=dpi)
+    plt.close(fig)
 
 
 def _pdf_text_page(pdf: Any, heading: str, text: str) -> None:
