@@ -6,7 +6,9 @@ estimate:
   backend: orbslam3       # orbslam3 | colmap | replay
   lambda_R: 0.4           # weight of the rotation term in the projection cost
   scale: auto             # auto | calibration | kinematics
-evaluate: {}
+evaluate:
+  rpe_delta_frames: 1     # RPE step
+  snapshots: 4            # instants of the 3-D shape figure
 report:
   title: softpipe shape-sensing report
   pdf: true
