@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import Annotated
 
 import typer
 
 from softpipe import __version__
-from softpipe.errors import NotBuiltError, SoftpipeError
+from softpipe.errors import SoftpipeError
 
 app = typer.Typer(
     name="softpipe",
@@ -52,10 +52,6 @@ def _root(
     ] = False,
 ) -> None:
     """softpipe command line."""
-
-
-def _not_built(command: str) -> NoReturn:
-    raise NotBuiltError(f"'softpipe {command}' is not built yet in softpipe {__version__}")
 
 
 # ----------------------------------------------------------------------------- stages
