@@ -65,6 +65,12 @@ class EstimateParams(BaseModel):
         description="tracked frames fitted at each end of the calibration move (1: the end poses themselves; "
         "more: a robust line through them, for a move that is still moving at its ends)",
     )
+    recently_lost_max_frames: int = Field(
+        10,
+        ge=0,
+        description="motion-model poses (ORB-SLAM3 RECENTLY_LOST) kept for at most this many frames "
+        "after tracking was lost; later ones are treated as untracked",
+    )
     projection_method: Literal["batched", "scipy"] = "batched"
     isolate_backend: bool = Field(
         True, description="run each camera's SLAM in a child process so a native crash fails only that trial"
@@ -167,6 +173,16 @@ def _run_backend(
                         f"backend {backend!r} crashed (the native library ended its process) {crashes} "
                         f"time(s) on {video.name}; rerun the trial, or try another backend"
                     ) from None
+
+
+def _stale_guesses(state: NDArray[np.str_], max_frames: int) -> NDArray[np.bool_]:
+    """bool (N,): ``recently_lost`` frames more than ``max_frames`` after the last ``ok`` frame."""
+    stale = np.zeros(len(state), dtype=bool)
+    run = 0
+    for i, st in enumerate(state):
+        run = run + 1 if st == "recently_lost" else 0
+        stale[i] = run > max_frames
+    return stale
 
 
 def _fps(vindex: Any) -> float:
@@ -276,7 +292,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 f"{trial.yaml_path}: cameras[{ci}].calibration.last_frame = {t0 - 1} leaves no trajectory "
                 f"frames in a video of {len(track)} frames"
             )
-        posed = track.posed
+        # RECENTLY_LOST poses are the motion model's guesses while the tracker searches; a few
+        # frames of them bridge a short dropout, a long run of them drifts without measurement.
+        posed = track.posed & ~_stale_guesses(track.state, params.recently_lost_max_frames)
         traj_posed = np.flatnonzero(posed[t0:])
         if traj_posed.size == 0:
             raise SlamError(
@@ -300,7 +318,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 f"{trial.yaml_path}: estimate.scale is 'calibration' but cameras[{ci}] has no "
                 "calibration.baseline_m"
             )
-        T_slam = track.T_slam_C
+        T_slam = track.T_slam_C.copy()
+        T_slam[~posed] = np.nan
         if use_calib and params.scale == "auto":
             assert calib is not None
             # The baseline is the metric length of the whole move; when SLAM initialises part-way
@@ -362,7 +381,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                     "t_ns": fdf["t_ns"].to_numpy(),
                     "state": track.state.astype(str),
                     "tracked_points": track.tracked_points,
-                    **_pose_frame("slam_", T_slam),
+                    **_pose_frame("slam_", track.T_slam_C),
                     **_pose_frame("s0_", T_S0),
                 }
             )
