@@ -71,6 +71,9 @@ class EstimateParams(BaseModel):
         description="motion-model poses (ORB-SLAM3 RECENTLY_LOST) kept for at most this many frames "
         "after tracking was lost; later ones are treated as untracked",
     )
+    slam_max_width: int = Field(
+        960, ge=0, description="videos wider than this are shrunk for SLAM (0: never); intrinsics follow"
+    )
     projection_method: Literal["batched", "scipy"] = "batched"
     isolate_backend: bool = Field(
         True, description="run each camera's SLAM in a child process so a native crash fails only that trial"
@@ -136,15 +139,27 @@ def _backend_params(
     return group
 
 
-def _track_in_child(backend: str, video: str, intrinsics: Any, backend_params: dict[str, Any]) -> Any:
+def _track_in_child(
+    backend: str,
+    video: str,
+    intrinsics: Any,
+    backend_params: dict[str, Any],
+    size: tuple[int, int] | None = None,
+) -> Any:
     """Run one camera's SLAM; the body of the child process (module level so it pickles)."""
     from softpipe.slam import get_backend
 
-    return get_backend(backend).run(_frames(Path(video)), intrinsics, backend_params)
+    return get_backend(backend).run(_frames(Path(video), size), intrinsics, backend_params)
 
 
 def _run_backend(
-    backend: str, video: Path, intrinsics: Any, backend_params: dict[str, Any], isolate: bool, retries: int
+    backend: str,
+    video: Path,
+    intrinsics: Any,
+    backend_params: dict[str, Any],
+    isolate: bool,
+    retries: int,
+    size: tuple[int, int] | None = None,
 ) -> Any:
     """One camera's CameraTrack from ``backend``.
 
@@ -154,7 +169,7 @@ def _run_backend(
     instead of killing the pipeline and every other trial.
     """
     if not isolate or backend == "replay":
-        return _track_in_child(backend, str(video), intrinsics, backend_params)
+        return _track_in_child(backend, str(video), intrinsics, backend_params, size)
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
@@ -163,7 +178,7 @@ def _run_backend(
     crashes = 0
     while True:
         with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
-            future = pool.submit(_track_in_child, backend, str(video), intrinsics, backend_params)
+            future = pool.submit(_track_in_child, backend, str(video), intrinsics, backend_params, size)
             try:
                 return future.result()
             except BrokenProcessPool:
@@ -220,10 +235,19 @@ def _proximal_q(
     return project(T, sub, lambda_R=lambda_R).q
 
 
-def _frames(video: Path) -> Iterator[tuple[int, np.ndarray]]:
+def _frames(video: Path, size: tuple[int, int] | None = None) -> Iterator[tuple[int, np.ndarray]]:
     from softpipe.sources.video import iter_frames
 
-    yield from iter_frames(video, gray=True)
+    yield from iter_frames(video, gray=True, scale=size)
+
+
+def _slam_size(width: int, height: int, max_width: int) -> tuple[int, int] | None:
+    """The (even) size SLAM runs at: the video's, or shrunk to ``max_width`` keeping the aspect."""
+    if max_width <= 0 or width <= max_width:
+        return None
+    w = max_width - max_width % 2
+    h = round(height * w / width)
+    return w, h - h % 2
 
 
 def _nan_poses(n: int) -> FloatArray:
@@ -274,6 +298,13 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         if note:
             warnings.append(f"camera {cam.name}: {note}")
         t0 = cam.calibration.last_frame + 1 if cam.calibration is not None else 0
+        size = _slam_size(vindex.width, vindex.height, params.slam_max_width)
+        if size is not None:
+            # ORB-SLAM3 is tuned for VGA-class images: at 1080p its fixed feature budget spreads over
+            # four times the pixels, extraction costs more per frame, and initialisation on the
+            # lab's repetitive checkerboard floor failed; the calibration is scaled to match.
+            intr, note = fit_to_video(intr, *size)
+            warnings.append(f"camera {cam.name}: SLAM ran at {size[0]}x{size[1]} ({note})")
         track = _run_backend(
             params.backend,
             files.video,
@@ -281,6 +312,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             _backend_params(params, cam.name, fdf["t_camera_ns"].to_numpy(), t0, _fps(vindex)),
             isolate=params.isolate_backend,
             retries=params.crash_retries,
+            size=size,
         )
         if len(track) != len(fdf) or not np.array_equal(track.frame, fdf["frame"].to_numpy()):
             raise SlamError(
