@@ -42,7 +42,7 @@ from typing import Any
 
 import yaml
 
-from softpipe.errors import ConfigError
+from softpipe.errors import ConfigError, SoftpipeError
 from softpipe.sim.presets import STUDIES, TrialPlan, study_plans
 from softpipe.stages.batch import TrialOutcome, run_stage_batch
 from softpipe.stages.report import (
@@ -428,7 +428,11 @@ def main(argv: list[str] | None = None) -> int:
     if a.from_json is not None:
         doc = json.loads(a.from_json.read_text(encoding="utf-8"))
     else:
-        doc = run_study(a.study, a.backend, a.out, a.only, a.jobs, a.seed, a.reuse_raw, not a.no_report)
+        try:
+            doc = run_study(a.study, a.backend, a.out, a.only, a.jobs, a.seed, a.reuse_raw, not a.no_report)
+        except SoftpipeError as err:  # bad arguments or a stage error outside the batch runner
+            print(f"study.py: error: {err}", file=sys.stderr)
+            return 2
         print(json.dumps(doc, indent=1, default=str))
     if a.markdown is not None:
         a.markdown.write_text(markdown(doc), encoding="utf-8")
