@@ -380,6 +380,12 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 T_slam, robot, ci, tie, q_proximal=q_prox, lambda_R=params.lambda_R
             )
             source = "kinematics"
+            if diag.get("at_bound"):
+                warnings.append(
+                    f"camera {cam.name}: the kinematic scale {scale:.3g} lies on its search bound: the "
+                    "trajectory does not constrain it (too little bending, or SLAM translation inconsistent "
+                    "with the PCC model); treat this camera's translation as unreliable"
+                )
         T_S0_C0 = align.initial_camera_pose(robot, ci)
         T_S0 = align.slam_to_s0(T_slam, T_S0_C0, scale, tie)
         s0_poses[cam.name] = (fdf["frame"].to_numpy(), fdf["t_ns"].to_numpy(), T_S0)
