@@ -78,7 +78,12 @@ class EstimateParams(BaseModel):
     isolate_backend: bool = Field(
         True, description="run each camera's SLAM in a child process so a native crash fails only that trial"
     )
-    crash_retries: int = Field(1, ge=0, le=5, description="new attempts after a backend crash")
+    crash_retries: int = Field(1, ge=0, le=5, description="new attempts after a backend crash or time-out")
+    slam_timeout_s: float = Field(
+        0.0,
+        ge=0,
+        description="a camera's SLAM run is stopped after this long (0: 300 s + 2 s a frame, 30 for COLMAP)",
+    )
     backbone_samples: int = Field(20, ge=2, le=200, description="backbone points per segment")
     orbslam3: dict[str, Any] = Field(default_factory=dict, description="ORB-SLAM3 backend parameters")
     colmap: dict[str, Any] = Field(default_factory=dict, description="COLMAP backend parameters")
@@ -152,6 +157,20 @@ def _track_in_child(
     return get_backend(backend).run(_frames(Path(video), size), intrinsics, backend_params)
 
 
+def _child_main(conn: Any, args: tuple[Any, ...]) -> None:
+    """Body of the SLAM child process: run one camera's backend, send back the track or the error."""
+    try:
+        result: tuple[str, Any] = ("ok", _track_in_child(*args))
+    except BaseException as err:  # sent to the parent, which raises it there
+        result = ("error", err)
+    try:
+        conn.send(result)
+    except Exception as err:  # an exception that does not pickle: send its text
+        conn.send(("error", SlamError(f"{type(result[1]).__name__}: {result[1]} ({err})")))
+    finally:
+        conn.close()
+
+
 def _run_backend(
     backend: str,
     video: Path,
@@ -160,34 +179,71 @@ def _run_backend(
     isolate: bool,
     retries: int,
     size: tuple[int, int] | None = None,
+    timeout_s: float | None = None,
+    child_main: Any = None,
 ) -> Any:
     """One camera's CameraTrack from ``backend``.
 
     ORB-SLAM3 and COLMAP are native libraries that can abort the whole process (a segmentation
-    fault in ORB-SLAM3's trajectory export has been seen), so by default each camera runs in a
-    child process: a crash becomes a SlamError for this trial (after ``retries`` new attempts)
-    instead of killing the pipeline and every other trial.
+    fault in ORB-SLAM3's trajectory export has been seen) or hang, so by default each camera runs
+    in a child process: a crash, or a run longer than ``timeout_s``, becomes a SlamError for this
+    trial (after ``retries`` new attempts) instead of stopping the pipeline and every other trial.
     """
+    args = (backend, str(video), intrinsics, backend_params, size)
     if not isolate or backend == "replay":
-        return _track_in_child(backend, str(video), intrinsics, backend_params, size)
+        return _track_in_child(*args)
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
 
-    ctx = multiprocessing.get_context("spawn")
-    crashes = 0
+    ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no state shared with this one
+    failures: list[str] = []
     while True:
-        with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
-            future = pool.submit(_track_in_child, backend, str(video), intrinsics, backend_params, size)
-            try:
-                return future.result()
-            except BrokenProcessPool:
-                crashes += 1
-                if crashes > retries:
-                    raise SlamError(
-                        f"backend {backend!r} crashed (the native library ended its process) {crashes} "
-                        f"time(s) on {video.name}; rerun the trial, or try another backend"
-                    ) from None
+        receive, send = ctx.Pipe(duplex=False)
+        child = ctx.Process(target=child_main or _child_main, args=(send, args), daemon=True)
+        child.start()
+        send.close()
+        try:
+            if receive.poll(timeout_s):
+                kind, payload = receive.recv()
+                child.join()
+                if kind == "error":
+                    raise payload
+                return payload
+            failures.append(f"no result after {timeout_s:.0f} s")
+        except EOFError:  # the child ended without sending: the native library killed it
+            failures.append(f"crashed (exit code {child.exitcode})")
+        finally:
+            receive.close()
+            if child.is_alive():
+                child.kill()
+            child.join()
+        if len(failures) > retries:
+            raise SlamError(
+                f"backend {backend!r} failed on {video.name} {len(failures)} time(s): {'; '.join(failures)}; "
+                "rerun the trial, or try another backend"
+            )
+
+
+def _implausible_move(diag: dict[str, Any]) -> str | None:
+    """Why the SLAM view of a lateral calibration move cannot be trusted for the scale, or None.
+
+    The move is a sideways translation: its SLAM path should be close to a straight line (a
+    zig-zag or a standstill means the map's translation is noise) and turn the camera little.
+    """
+    straight = diag.get("straightness")
+    if straight is None or not np.isfinite(straight) or straight < 0.5:
+        return f"is not a straight translation (straightness {straight}, expected >= 0.5)"
+    turn = diag.get("rotation_change_rad")
+    if turn is not None and np.isfinite(turn) and turn > 0.35:
+        return f"turns the camera by {turn:.2f} rad (expected a lateral move, < 0.35 rad)"
+    return None
+
+
+def _slam_timeout(params: EstimateParams, n_frames: int) -> float:
+    """Seconds a camera's SLAM may take before it is stopped (params, or a generous default)."""
+    if params.slam_timeout_s > 0:
+        return params.slam_timeout_s
+    per_frame = 30.0 if params.backend == "colmap" else 2.0  # COLMAP needs seconds a frame here
+    return 300.0 + per_frame * n_frames
 
 
 def _stale_guesses(state: NDArray[np.str_], max_frames: int) -> NDArray[np.bool_]:
@@ -313,6 +369,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             isolate=params.isolate_backend,
             retries=params.crash_retries,
             size=size,
+            timeout_s=_slam_timeout(params, len(fdf)),
         )
         if len(track) != len(fdf) or not np.array_equal(track.frame, fdf["frame"].to_numpy()):
             raise SlamError(
@@ -374,7 +431,14 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 window=params.calibration_window,
             )
             source = "calibration"
-        else:
+            implausible = _implausible_move(diag)
+            if implausible and params.scale == "auto":
+                warnings.append(
+                    f"camera {cam.name}: in SLAM the calibration move {implausible}; "
+                    "scale from the kinematics instead"
+                )
+                use_calib = False
+        if not use_calib:
             q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), params.lambda_R)
             scale, diag = align.scale_from_kinematics(
                 T_slam, robot, ci, tie, q_proximal=q_prox, lambda_R=params.lambda_R

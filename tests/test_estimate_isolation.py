@@ -1,0 +1,65 @@
+"""A SLAM backend that crashes or hangs fails its trial with a clear error, not the pipeline."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from softpipe.errors import SlamError
+from softpipe.stages.estimate import _run_backend
+
+
+def crashing_child(conn: Any, args: tuple[Any, ...]) -> None:
+    os._exit(139)  # what a segmentation fault in native code looks like from outside
+
+
+def hanging_child(conn: Any, args: tuple[Any, ...]) -> None:
+    time.sleep(60)
+
+
+def answering_child(conn: Any, args: tuple[Any, ...]) -> None:
+    conn.send(("ok", {"backend": args[0], "video": Path(args[1]).name}))
+    conn.close()
+
+
+def raising_child(conn: Any, args: tuple[Any, ...]) -> None:
+    conn.send(("error", SlamError("camera never initialised")))
+    conn.close()
+
+
+def _run(child: Any, timeout_s: float = 30.0, retries: int = 1) -> Any:
+    return _run_backend(
+        "orbslam3",
+        Path("tip.mp4"),
+        None,
+        {},
+        isolate=True,
+        retries=retries,
+        timeout_s=timeout_s,
+        child_main=child,
+    )
+
+
+def test_result_comes_back_from_the_child() -> None:
+    assert _run(answering_child) == {"backend": "orbslam3", "video": "tip.mp4"}
+
+
+def test_backend_error_is_raised_in_the_parent() -> None:
+    with pytest.raises(SlamError, match="never initialised"):
+        _run(raising_child)
+
+
+def test_crash_is_retried_then_reported() -> None:
+    with pytest.raises(SlamError, match=r"failed on tip.mp4 2 time\(s\): crashed \(exit code 139\); crashed"):
+        _run(crashing_child, retries=1)
+
+
+def test_hang_is_stopped_after_the_time_limit() -> None:
+    start = time.monotonic()
+    with pytest.raises(SlamError, match=r"1 time\(s\): no result after 2 s"):
+        _run(hanging_child, timeout_s=2.0, retries=0)
+    assert time.monotonic() - start < 30
