@@ -63,3 +63,14 @@ def test_hang_is_stopped_after_the_time_limit() -> None:
     with pytest.raises(SlamError, match=r"1 time\(s\): no result after 2 s"):
         _run(hanging_child, timeout_s=2.0, retries=0)
     assert time.monotonic() - start < 30
+
+
+def test_calibration_moves_that_cannot_set_the_scale_are_named() -> None:
+    from softpipe.stages.estimate import _implausible_move
+
+    assert _implausible_move({"straightness": 0.25, "rotation_change_rad": 0.02}) is None
+    assert "barely moves" in str(_implausible_move({"straightness": 8.5e-7, "rotation_change_rad": 0.0}))
+    assert "turns the camera by 0.60 rad" in str(
+        _implausible_move({"straightness": 0.9, "rotation_change_rad": 0.6})
+    )
+    assert "barely moves" in str(_implausible_move({"straightness": float("nan")}))

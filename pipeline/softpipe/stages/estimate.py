@@ -226,12 +226,14 @@ def _run_backend(
 def _implausible_move(diag: dict[str, Any]) -> str | None:
     """Why the SLAM view of a lateral calibration move cannot be trusted for the scale, or None.
 
-    The move is a sideways translation: its SLAM path should be close to a straight line (a
-    zig-zag or a standstill means the map's translation is noise) and turn the camera little.
+    The move is a sideways translation: its SLAM displacement must be a real part of its SLAM path
+    (a standstill whose path is all jitter gives a scale of noise; per-frame jitter while the robot
+    rests at the ends brings real moves down to straightness 0.2-0.3, so the bound is loose) and
+    it should turn the camera little.
     """
     straight = diag.get("straightness")
-    if straight is None or not np.isfinite(straight) or straight < 0.5:
-        return f"is not a straight translation (straightness {straight}, expected >= 0.5)"
+    if straight is None or not np.isfinite(straight) or straight < 0.1:
+        return f"barely moves (straightness {straight}, expected >= 0.1)"
     turn = diag.get("rotation_change_rad")
     if turn is not None and np.isfinite(turn) and turn > 0.35:
         return f"turns the camera by {turn:.2f} rad (expected a lateral move, < 0.35 rad)"
