@@ -77,9 +77,7 @@ def test_failure_is_recorded_and_others_go_on(tmp_path: Path) -> None:
     # a downstream stage passes the failure on without calling the stage
     down = tmp_path / "down"
     rec = Recorder()
-    outcomes = run_batch(
-        "next", trials, down, {}, rec, upstream=lambda t: out / t, progress=lambda m: None
-    )
+    outcomes = run_batch("next", trials, down, {}, rec, upstream=lambda t: out / t, progress=lambda m: None)
     assert rec.calls == ["b"]
     doc = json.loads((down / "a" / FAILED).read_text())
     assert doc["reason"] == "upstream demo: a is broken"
