@@ -112,6 +112,16 @@ def pose7_from_transform(T: ArrayLike) -> FloatArray:
     return out
 
 
+def pose7_or_nan(T: ArrayLike) -> FloatArray:
+    """Poses (N, 7) from transforms (N, 4, 4) that may be NaN (untracked): NaN rows stay NaN."""
+    arr = np.asarray(T, dtype=np.float64)
+    out = np.full((arr.shape[0], 7), np.nan)
+    ok = np.isfinite(arr).all(axis=(1, 2))
+    if ok.any():
+        out[ok] = pose7_from_transform(arr[ok])
+    return out
+
+
 def invert_transform(T: ArrayLike) -> FloatArray:
     """Inverse of rigid transforms (..., 4, 4) using R^T (exact for rigid motions)."""
     arr = np.asarray(T, dtype=np.float64)

@@ -28,7 +28,8 @@ COLOR = {"groundtruth": "black", "slam": "tab:orange", "projected": "tab:blue"}
 LABEL = {"groundtruth": "ground truth", "slam": "SLAM", "projected": "projected (PCC)"}
 
 
-def _zaxis(quat_wxyz: NDArray[np.float64]) -> NDArray[np.float64]:
+def zaxis(quat_wxyz: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Third rotation columns (N, 3) of quaternions (N, 4) wxyz; NaN rows stay NaN."""
     out = np.full((len(quat_wxyz), 3), np.nan)
     ok = np.all(np.isfinite(quat_wxyz), axis=1)
     if ok.any():
@@ -42,7 +43,7 @@ def fig_trajectory(series: Mapping[str, Mapping[str, NDArray[np.float64]]], titl
     names = ("x", "y", "z")
     for kind, data in series.items():
         t, pose = data["t_s"], data["pose"]
-        z = _zaxis(pose[:, 3:])
+        z = zaxis(pose[:, 3:])
         for j in range(3):
             axes[0, j].plot(t, pose[:, j], STYLE[kind], color=COLOR[kind], lw=1.4, label=LABEL[kind])
             axes[1, j].plot(t, z[:, j], STYLE[kind], color=COLOR[kind], lw=1.4)

@@ -487,6 +487,17 @@ def write_rosbag_poses(
 
     suffix = ".bag" if version == "ros1" else ""
     with atomic_path(path, suffix=suffix) as tmp:
+
+        def pose_msg(seq: int, t: int, name: str, i: int) -> Any:
+            p = bodies[name].pose[i]
+            return PoseStamped(
+                header=Header(**header_kw(t, seq)),
+                pose=Pose(
+                    position=Point(x=p[0], y=p[1], z=p[2]),
+                    orientation=Quaternion(x=p[4], y=p[5], z=p[6], w=p[3]),
+                ),
+            )
+
         if version == "ros2":
             from rosbags.rosbag2 import StoragePlugin
             from rosbags.rosbag2 import Writer as Writer2
@@ -496,15 +507,7 @@ def write_rosbag_poses(
             with writer2:
                 conns = {n: writer2.add_connection(topics[n], msgtype, typestore=store) for n in bodies}
                 for seq, (t, name, i) in enumerate(events):
-                    p = bodies[name].pose[i]
-                    msg = PoseStamped(
-                        header=Header(**header_kw(t, seq)),
-                        pose=Pose(
-                            position=Point(x=p[0], y=p[1], z=p[2]),
-                            orientation=Quaternion(x=p[4], y=p[5], z=p[6], w=p[3]),
-                        ),
-                    )
-                    writer2.write(conns[name], t, store.serialize_cdr(msg, msgtype))
+                    writer2.write(conns[name], t, store.serialize_cdr(pose_msg(seq, t, name, i), msgtype))
         else:
             from rosbags.rosbag1 import Writer as Writer1
 
@@ -512,13 +515,5 @@ def write_rosbag_poses(
             with writer1:
                 conns = {n: writer1.add_connection(topics[n], msgtype, typestore=store) for n in bodies}
                 for seq, (t, name, i) in enumerate(events):
-                    p = bodies[name].pose[i]
-                    msg = PoseStamped(
-                        header=Header(**header_kw(t, seq)),
-                        pose=Pose(
-                            position=Point(x=p[0], y=p[1], z=p[2]),
-                            orientation=Quaternion(x=p[4], y=p[5], z=p[6], w=p[3]),
-                        ),
-                    )
-                    writer1.write(conns[name], t, store.serialize_ros1(msg, msgtype))
+                    writer1.write(conns[name], t, store.serialize_ros1(pose_msg(seq, t, name, i), msgtype))
     return path

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -22,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -298,6 +300,24 @@ def atomic_path(target: Path | str, suffix: str = "") -> Iterator[Path]:
         elif tmp.exists():
             tmp.unlink()
         raise
+
+
+def json_safe(obj: Any) -> Any:
+    """Plain JSON types: numpy scalars/arrays become numbers/lists, NaN/inf become None, other
+    objects (paths, enums) their text."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        return json_safe(obj.item())
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, str | int | bool) or obj is None:
+        return obj
+    return str(obj)
 
 
 def write_json(path: Path | str, obj: Any) -> Path:

@@ -34,9 +34,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from softpipe import __version__
 from softpipe.errors import ProjectionError, SlamError, TrialError
-from softpipe.geometry import pose7_from_transform
+from softpipe.geometry import pose7_or_nan
 from softpipe.sources import tables
-from softpipe.sources.tables import atomic_path, write_json, write_table
+from softpipe.sources.tables import atomic_path, json_safe, write_json, write_table
 
 FloatArray = NDArray[np.float64]
 POSE = ("tx", "ty", "tz", "qw", "qx", "qy", "qz")
@@ -308,15 +308,8 @@ def _slam_size(width: int, height: int, max_width: int) -> tuple[int, int] | Non
     return w, h - h % 2
 
 
-def _nan_poses(n: int) -> FloatArray:
-    return np.full((n, 4, 4), np.nan)
-
-
 def _pose_frame(prefix: str, T: FloatArray) -> dict[str, FloatArray]:
-    out = np.full((len(T), 7), np.nan)
-    ok = np.isfinite(T).all(axis=(1, 2))
-    if ok.any():
-        out[ok] = pose7_from_transform(T[ok])
+    out = pose7_or_nan(T)
     return {prefix + name: out[:, j] for j, name in enumerate(POSE)}
 
 
@@ -467,12 +460,12 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             "tie_frame": tie,
             "scale": float(scale),
             "scale_source": source,
-            "scale_diagnostics": _jsonable(diag),
+            "scale_diagnostics": json_safe(diag),
             "states": {
                 str(k): int(v) for k, v in zip(*np.unique(track.state, return_counts=True), strict=True)
             },
             "maps": sorted({int(m) for m in track.map_id if m >= 0}),
-            "backend_info": _jsonable(dict(track.info)),
+            "backend_info": json_safe(dict(track.info)),
             "intrinsics": str(files.intrinsics.name),
         }
         slam_rows.append(
@@ -593,23 +586,6 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         doc["timings_s"]["total"] = round(time.perf_counter() - start, 4)
         write_json(tmp / "estimate.json", doc)
     return EstimateResult(out_dir, cam_info, len(frames_traj), time.perf_counter() - start, warnings)
-
-
-def _jsonable(obj: Any) -> Any:
-    """Plain JSON types (numpy scalars/arrays become numbers/lists; NaN becomes None)."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return _jsonable(obj.item())
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, str | int | bool) or obj is None:
-        return obj
-    return str(obj)
 
 
 class _CameraDoc(BaseModel):

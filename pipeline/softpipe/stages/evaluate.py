@@ -48,7 +48,12 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from softpipe import __version__
 from softpipe.errors import EvaluationError
-from softpipe.geometry import POSE_COLUMNS, pose7_from_transform, rotation_angle, transform_from_pose7
+from softpipe.geometry import (
+    POSE_COLUMNS,
+    pose7_or_nan,
+    rotation_angle,
+    transform_from_pose7,
+)
 from softpipe.metrics import Comparison, compare_poses
 from softpipe.sources import tables
 from softpipe.sources.tables import Column, TableSchema, atomic_path, write_json, write_table
@@ -312,10 +317,9 @@ def _error_rows(
 
 def _series_rows(camera: str, kind: str, frame: IntArray, t_ns: IntArray, T: FloatArray) -> pd.DataFrame:
     ok = np.isfinite(T).all(axis=(1, 2))
-    # series' pose columns are not nullable: rows without a pose hold the identity and valid=False.
-    pose = np.tile([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], (len(T), 1))
-    if ok.any():
-        pose[ok] = pose7_from_transform(T[ok])
+    # rows without a pose hold the identity and valid=False
+    pose = pose7_or_nan(T)
+    pose[~ok] = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
     return pd.DataFrame(
         {
             "camera": camera,

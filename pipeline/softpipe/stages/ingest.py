@@ -505,7 +505,7 @@ def run_ingest(trial_dir: Path | str, params: IngestParams | None, out_dir: Path
         "params": params.model_dump(),
         "warnings": warnings,
     }
-    doc = _json_safe(doc)
+    doc = tables.json_safe(doc)
     _IngestDoc.model_validate(doc)  # the contract the later stages rely on
 
     with tables.atomic_path(out_dir) as tmp:
@@ -526,19 +526,6 @@ def run_ingest(trial_dir: Path | str, params: IngestParams | None, out_dir: Path
         warnings=tuple(warnings),
         seconds=time.perf_counter() - start,
     )
-
-
-def _json_safe(obj: Any) -> Any:
-    """NaN/inf -> None and numpy scalars -> Python (JSON refuses NaN)."""
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
 
 
 __all__ = ["JSON_SCHEMAS", "IngestParams", "IngestResult", "run_ingest"]

@@ -314,9 +314,9 @@ def trial_figures(r: TrialResult, params: ReportParams) -> tuple[list[tuple[str,
                     if not common.size:
                         continue
                     g, e = gt["pose"][gi], est["pose"][ei]
-                    from softpipe.plots import _zaxis
+                    from softpipe.plots import zaxis
 
-                    dz = np.clip(np.sum(_zaxis(g[:, 3:]) * _zaxis(e[:, 3:]), axis=1), -1, 1)
+                    dz = np.clip(np.sum(zaxis(g[:, 3:]) * zaxis(e[:, 3:]), axis=1), -1, 1)
                     errs[kind] = {
                         "t_s": gt["t_s"][gi],
                         "e_t_m": np.linalg.norm(g[:, :3] - e[:, :3], axis=1),
