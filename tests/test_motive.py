@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 from datetime import datetime
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -216,16 +218,31 @@ def test_write_read_roundtrip_euler(tmp_path: Path, order: str) -> None:
     assert rotation_angle(np.swapaxes(Ra, 1, 2) @ Rb).max() < 1e-5
 
 
+def rechunked(table: pa.Table, aligned: bool) -> pa.Table:
+    """``table`` in 7-row chunks (50 rows: 8 chunks, the last one short), or, when not ``aligned``,
+    with every column cut at its own row counts (the reader then combines the chunks first)."""
+    if aligned:
+        return pa.Table.from_batches(table.to_batches(max_chunksize=7))
+    columns = []
+    for j, name in enumerate(table.column_names):
+        arr = table.column(name).combine_chunks()
+        cuts = [0, *range(3 + j % 5, len(arr), 11 + j % 3), len(arr)]
+        columns.append(pa.chunked_array([arr[a:b] for a, b in itertools.pairwise(cuts)]))
+    return pa.table(columns, names=table.column_names)
+
+
+@pytest.mark.parametrize("aligned", [True, False])
 @pytest.mark.parametrize("rotation_type", ["Quaternion", "ZYX"])
 def test_row_blocks_match_an_independent_reading(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rotation_type: str
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rotation_type: str, aligned: bool
 ) -> None:
     from softpipe.sources import motive
 
     bodies = {"a": make_body("a", seed=3), "b": make_body("b", seed=4)}
     path = write_motive_csv(tmp_path / "t.csv", bodies, length_unit="mm", rotation_type=rotation_type)
     whole = read_motive_csv(path)
-    monkeypatch.setattr(motive, "_BLOCK_ROWS", 7)  # 50 rows: 8 blocks, the last one short
+    read_block = motive._read_block
+    monkeypatch.setattr(motive, "_read_block", lambda *a, **k: rechunked(read_block(*a, **k), aligned))
     blocked = read_motive_csv(path)
     rows = raw_rows(path)
     for name in bodies:
@@ -604,6 +621,31 @@ def test_non_unit_quaternion(good_csv: Path) -> None:
         MotiveCSVError, match=r"line 8: rigid body 'b' quaternion has norm 0\.5; expected a unit"
     ):
         read_motive_csv(good_csv)
+
+
+def test_infinite_cell(good_csv: Path) -> None:
+    rows = raw_rows(good_csv)
+    rows[9][7] = "inf"  # a position cell of the first body, third data row
+    with good_csv.open("w", newline="") as fh:
+        csv.writer(fh, lineterminator="\r\n").writerows(rows)
+    with pytest.raises(
+        MotiveCSVError, match=r"line 10: rigid body '\w+' holds a non-finite value; expected finite"
+    ):
+        read_motive_csv(good_csv)
+
+
+def test_partly_empty_pose_rows_untracked_with_warning(good_csv: Path) -> None:
+    rows = raw_rows(good_csv)
+    body = rows[3][2]
+    rows[8][2] = ""  # one rotation cell of the first body, second data row
+    rows[11][2:9] = [""] * 7  # a whole pose of it, fifth data row: occluded, no warning for it
+    with good_csv.open("w", newline="") as fh:
+        csv.writer(fh, lineterminator="\r\n").writerows(rows)
+    track = read_motive_csv(good_csv).bodies[body]
+    assert not track.valid[1] and not track.valid[4] and track.valid[[0, 2, 3]].all()
+    assert np.isnan(track.pose[[1, 4]]).all()
+    warnings = read_motive_csv(good_csv).warnings
+    assert any(f"rigid body '{body}': 1 row(s) with some pose cells empty" in w for w in warnings)
 
 
 def test_missing_rotation_column(good_csv: Path) -> None:

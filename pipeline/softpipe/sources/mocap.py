@@ -127,6 +127,47 @@ class BodyTrack:
                 )
             object.__setattr__(self, "mean_marker_error_m", _readonly(err))
 
+    @classmethod
+    def from_checked(
+        cls,
+        name: str,
+        t_ns: NDArray[np.int64],
+        pose: NDArray[np.float64],
+        valid: NDArray[np.bool_],
+        mean_marker_error_m: NDArray[np.float64] | None = None,
+    ) -> BodyTrack:
+        """A rigid-body track from arrays a reader has already checked, taken over without a copy.
+
+        For readers of large files (a 400,000-row Motive export spends about a third of its
+        post-parse time copying and re-checking what the reader just built). The caller guarantees
+        what ``__post_init__`` would enforce: int64 ``t_ns`` (N,), float64 ``pose`` (N, 7) with unit
+        quaternions, ``qw >= 0`` and NaN rows exactly where ``valid`` (N,) is False; the arrays are
+        made read-only and must not be written afterwards. Only the shapes are checked here.
+        """
+        n = t_ns.shape[0]
+        if pose.shape != (n, 7) or valid.shape != (n,) or t_ns.dtype != np.int64 or pose.dtype != np.float64:
+            raise ArgumentError(
+                f"BodyTrack '{name}': from_checked needs int64 t_ns (N,), float64 pose (N, 7) and "
+                f"valid (N,); found {t_ns.dtype} {t_ns.shape}, {pose.dtype} {pose.shape}, {valid.shape}"
+            )
+        if mean_marker_error_m is not None and mean_marker_error_m.shape != (n,):
+            raise ArgumentError(
+                f"BodyTrack '{name}': mean_marker_error_m must have shape ({n},), "
+                f"found {mean_marker_error_m.shape}"
+            )
+        track = object.__new__(cls)
+        for key, value in (
+            ("name", name),
+            ("t_ns", _readonly(t_ns)),
+            ("pose", _readonly(pose)),
+            ("valid", _readonly(valid)),
+            ("kind", "rigid_body"),
+            ("mean_marker_error_m", None if mean_marker_error_m is None else _readonly(mean_marker_error_m)),
+            ("frame_id", ""),
+        ):
+            object.__setattr__(track, key, value)
+        return track
+
     def __len__(self) -> int:
         return int(self.t_ns.size)
 

@@ -30,7 +30,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import pyarrow as pa
@@ -59,7 +59,6 @@ _UNIT_WORDS = {short: word.capitalize() for word, (short, _) in LENGTH_UNITS.ite
 
 _KNOWN_VERSIONS = ("1.2", "1.21", "1.22", "1.23", "1.24")
 _HEADER_SCAN_LINES = 24
-_BLOCK_ROWS = 16384  # rows per cache-sized block (16384 x 7 float64 = 0.9 MB) when building pose arrays
 _RIGID_BODY = "Rigid Body"
 _RB_MARKER = "Rigid Body Marker"
 _MARKER = "Marker"
@@ -407,6 +406,110 @@ def _all_finite(columns: list[NDArray[np.float64]]) -> NDArray[np.bool_]:
     return ok
 
 
+def _chunk_values(chunk: pa.Array) -> tuple[NDArray[np.float64], NDArray[np.bool_] | None]:
+    """A zero-copy view of a float64 chunk's values and its validity (None when it has no nulls).
+
+    The values under null slots are whatever the buffer holds: callers mask them with the validity.
+    """
+    n, off = len(chunk), chunk.offset
+    bitmap, data = chunk.buffers()
+    values = np.frombuffer(data, dtype=np.float64, count=n, offset=off * 8)
+    if chunk.null_count == 0:
+        return values, None
+    bits = np.unpackbits(np.frombuffer(bitmap, dtype=np.uint8), count=off + n, bitorder="little")
+    return values, bits[off:].view(np.bool_)
+
+
+class _PoseBlock(NamedTuple):
+    pose: NDArray[np.float64]  # (N, 7) metres and unit quaternions with qw >= 0, NaN rows where untracked
+    present: NDArray[np.bool_]  # (N,) rows with every pose cell filled
+    partial: int  # rows with some but not all pose cells filled (untracked)
+    bad_row: int | None  # first present row with a non-unit quaternion or a non-finite cell
+    bad_norm: float  # |q| of that row (NaN when a cell is not finite)
+
+
+def _rigid_pose(table: pa.Table, asset: _Asset, rotation_type: str, scale: float) -> _PoseBlock:
+    """The pose block of one rigid body, with what is needed to report its bad rows.
+
+    Positions are scaled to metres; quaternions are divided by ``+-|q|`` (unit length, ``qw >= 0``)
+    after |q| is checked to be within 1e-3 of 1; rows with an empty pose cell are NaN. For Euler
+    exports the rotation part is NaN here and left to the caller. Works chunk by chunk on views of
+    pyarrow's buffers (no library call does this): converting each column to a NaN-filled array
+    and then testing it for NaN streams every value through memory twice more, which was a third
+    of the reader's post-parse time on a 5-body, 400,000-row export.
+    """
+    quaternion = rotation_type == "Quaternion"
+    names = [f"c{asset.columns[('Position', ax)]}" for ax in "XYZ"]
+    names += [f"c{asset.columns[('Rotation', ax)]}" for ax in ("WXYZ" if quaternion else rotation_type)]
+    columns = [table.column(name) for name in names]
+    if len({tuple(len(c) for c in col.chunks) for col in columns}) != 1:
+        columns = [pa.chunked_array([col.combine_chunks()]) for col in columns]
+    n = table.num_rows
+    pose = np.empty((n, 7))
+    if not quaternion:
+        pose[:, 3:] = np.nan
+    present = np.ones(n, dtype=np.bool_)
+    partial = 0
+    bad_row: int | None = None
+    bad_norm = math.nan
+    work = np.empty(0)
+    lo = 0
+    for k in range(columns[0].num_chunks):
+        pieces = [_chunk_values(col.chunk(k)) for col in columns]
+        m = len(pieces[0][0])
+        hi = lo + m
+        block = pose[lo:hi]
+        for c, (values, _) in enumerate(pieces[:3]):
+            np.multiply(values, scale, out=block[:, c])
+        here = present[lo:hi]
+        masks = [ok for _, ok in pieces if ok is not None]
+        for ok in masks:
+            here &= ok
+        if masks:
+            if len(masks) == len(pieces):
+                any_cell = masks[0].copy()
+                for ok in masks[1:]:
+                    any_cell |= ok
+                partial += int(np.count_nonzero(any_cell & ~here))
+            else:  # a column without empty cells fills every row
+                partial += int(np.count_nonzero(~here))
+        if work.size < m:
+            work = np.empty(m)
+        check = work[:m]
+        if quaternion:
+            for c, (values, _) in enumerate(pieces[3:], start=3):
+                block[:, c] = values
+            quat = block[:, 3:]
+            np.einsum("ij,ij->i", quat, quat, out=check)
+            np.sqrt(check, out=check)
+            np.copysign(check, quat[:, 0], out=check)  # divide by -|q| where qw < 0: qw >= 0 afterwards
+            with np.errstate(invalid="ignore", divide="ignore"):  # empty cells: blanked below
+                np.divide(quat, check[:, None], out=quat)
+            np.abs(check, out=check)
+            check -= 1.0  # |q| - 1
+        else:
+            check[:] = 0.0
+        # The sum of a chunk's cells is finite when none of them is inf (an empty cell is a null,
+        # not a NaN): only then can the row-wise test be skipped. It makes check NaN where a cell is
+        # not finite, as inf * 0 and inf - inf are NaN.
+        with np.errstate(invalid="ignore", over="ignore"):
+            if not all(math.isfinite(float(np.add.reduce(values))) for values, _ in pieces):
+                for values, _ in pieces[3:]:
+                    check += values * 0.0
+                check += np.einsum("ij->i", block[:, :3]) * 0.0
+        if bad_row is None:
+            with np.errstate(invalid="ignore"):
+                off = ~(np.abs(check) <= 1e-3)  # also True where check is NaN
+            off &= here
+            if np.any(off):
+                i = int(np.flatnonzero(off)[0])
+                bad_row, bad_norm = lo + i, float(check[i] + 1.0) if quaternion else math.nan
+        if masks:
+            block[~here] = np.nan
+        lo = hi
+    return _PoseBlock(pose, present, partial, bad_row, bad_norm)
+
+
 def _infer_unit_from_table(
     table: pa.Table, assets: list[_Asset], rigid_names: set[str]
 ) -> tuple[str, float, str]:
@@ -668,81 +771,33 @@ def read_motive_csv(path: Path | str) -> MocapData:
         warnings.append(note)
         unit_source = "inferred"
 
-    # Everything below works on contiguous (N,) columns: per-column ufuncs are several times cheaper
-    # than row-wise reductions over (N, 7) blocks, and each value is copied once into the (N, 7) pose
-    # block it ends up in.
     bodies: dict[str, BodyTrack] = {}
-    # One (N, 7) work block serves body after body, as BodyTrack keeps a copy of what it is given:
-    # fresh multi-MB blocks cost page faults, a large share of the post-parse time on a loaded machine.
-    pose_buf: NDArray[np.float64] | None = None
     quaternion = rotation_type == "Quaternion"
-    rot_axes = "XYZW" if quaternion else "XYZ"
     for x in rigid:
-        pos_cols = [_col(table, x.columns[("Position", ax)]) for ax in "XYZ"]
-        rot_cols = {ax: _col(table, x.columns[("Rotation", ax)]) for ax in rot_axes}
-        finite = [np.isfinite(values) for values in (*pos_cols, *rot_cols.values())]
-        present = finite[0].copy()
-        for flags in finite[1:]:
-            present &= flags
-        all_present = bool(present.all())
-        if not all_present:
-            partial = finite[0].copy()  # rows with at least one pose cell filled ...
-            for flags in finite[1:]:
-                partial |= flags
-            partial &= ~present  # ... but not all of them
-            if np.any(partial):
-                warnings.append(
-                    f"rigid body '{x.name}': {int(partial.sum())} row(s) with some pose cells empty "
-                    "treated as untracked"
-                )
-        pose = pose_buf = np.empty((n, 7)) if pose_buf is None else pose_buf
-        rot_in_pose = [rot_cols[ax] for ax in "WXYZ"] if quaternion else []
-        norm = np.empty(n)  # |q|, squared until the square root below
-        # Row blocks that stay in cache: filling the whole (N, 7) block one column at a time would
-        # stream every cache line of it through memory seven times.
-        for lo in range(0, n, _BLOCK_ROWS):
-            hi = min(n, lo + _BLOCK_ROWS)
-            block = pose[lo:hi]
-            for c, values in enumerate(pos_cols):
-                np.multiply(values[lo:hi], scale, out=block[:, c])
-            for c, values in enumerate(rot_in_pose, start=3):
-                block[:, c] = values[lo:hi]
-            if quaternion:
-                np.einsum("ij,ij->i", block[:, 3:], block[:, 3:], out=norm[lo:hi])
-        if not quaternion:
-            pose[:, 3:] = np.nan
-            if np.any(present):
-                angles = np.column_stack([rot_cols[ax][present] for ax in rotation_type])
-                pose[present, 3:] = Rotation.from_euler(rotation_type, angles, degrees=True).as_quat()[
-                    :, [3, 0, 1, 2]
-                ]
-            np.einsum("ij,ij->i", pose[:, 3:], pose[:, 3:], out=norm)
-        np.sqrt(norm, out=norm)
-        with np.errstate(invalid="ignore"):
-            off = np.abs(norm - 1.0) > 1e-3  # False for NaN rows
-        if not all_present:
-            off &= present  # a partly filled row is untracked, whatever its rotation cells hold
-        if np.any(off):
-            k = int(np.flatnonzero(off)[0])
-            raise _err(
-                path,
-                f"line {data_line + k}",
-                f"rigid body '{x.name}' quaternion has norm {norm[k]:.6g}; expected a unit quaternion",
+        pose, present, partial, bad_row, bad_norm = _rigid_pose(table, x, rotation_type, scale)
+        if partial:
+            warnings.append(
+                f"rigid body '{x.name}': {partial} row(s) with some pose cells empty treated as untracked"
             )
+        if bad_row is not None:
+            off_unit = math.isfinite(bad_norm)
+            found = f"quaternion has norm {bad_norm:.6g}" if off_unit else "holds a non-finite value"
+            want = "a unit quaternion" if off_unit else "finite numbers or empty cells"
+            raise _err(path, f"line {data_line + bad_row}", f"rigid body '{x.name}' {found}; expected {want}")
+        if not quaternion and np.any(present):
+            angles = np.column_stack(
+                [_col(table, x.columns[("Rotation", ax)])[present] for ax in rotation_type]
+            )
+            quat = Rotation.from_euler(rotation_type, angles, degrees=True).as_quat()[:, [3, 0, 1, 2]]
+            quat *= np.where(quat[:, :1] < 0.0, -1.0, 1.0)
+            pose[present, 3:] = quat
         err_col = next((x.columns[(q, "")] for q in _ERROR_QUANTITIES if (q, "") in x.columns), None)
         mme = None
         if err_col is not None:
             err = _col(table, err_col)
             if np.any(np.isfinite(err)):
                 mme = np.multiply(err, scale, out=err) if err.flags.writeable else err * scale
-        # BodyTrack sets every column of the rows with valid == False to NaN (in its own copy), so the
-        # untracked rows are not blanked here a second time.
-        track = BodyTrack(
-            name=x.name, t_ns=t_ns, pose=pose, valid=present, kind="rigid_body", mean_marker_error_m=mme
-        )
-        if np.may_share_memory(track.pose, pose):
-            pose_buf = None  # the track holds the block itself: the next body needs a new one
-        bodies[x.name] = track
+        bodies[x.name] = BodyTrack.from_checked(x.name, t_ns, pose, present, mean_marker_error_m=mme)
     markers: dict[str, MarkerTrack] = {}
     position_buf: NDArray[np.float64] | None = None  # reused like pose_buf
     for x in assets:
