@@ -86,6 +86,34 @@ def test_batched_recovers_q_from_exact_poses(n_segments: int, extensible: bool) 
         assert np.all(res.q[..., 2] == 0.0)
 
 
+@pytest.mark.parametrize("method", ["batched", "scipy"])
+@pytest.mark.parametrize(("n_segments", "extensible"), [(1, False), (1, True), (3, False), (3, True)])
+def test_rotation_only_frames_recover_the_bending(n_segments: int, extensible: bool, method: Method) -> None:
+    # Every other frame loses its translation: the rotation alone fixes (Δx, Δy) of each segment
+    # (θ < π here); δL is not observable from rotation and stays 0 on those frames.
+    robot = make_robot(n_segments, extensible, seed=20 + n_segments)
+    # The scipy reference warm-starts from the previous frame: it needs a trajectory, not random q.
+    n = 60 if method == "scipy" else 300
+    q = smooth_q(robot, n) if method == "scipy" else random_q(robot, n, seed=30 + n_segments)
+    T = camera_poses(q, robot)
+    rot_only = np.arange(n) % 2 == 1
+    T[rot_only, :, :3, 3] = np.nan
+    res = project(T, robot, method=method)
+    assert res.converged.all()
+    np.testing.assert_array_equal(res.rotation_only, np.repeat(rot_only[:, None], n_segments, axis=1))
+    np.testing.assert_allclose(res.q[..., :2], q[..., :2], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(res.q[~rot_only], q[~rot_only], atol=1e-9, rtol=0)
+    assert np.all(res.q[rot_only, :, 2] == 0.0)
+    assert np.isnan(res.f_t[rot_only]).all() and np.isfinite(res.f_t[~rot_only]).all()
+    np.testing.assert_allclose(res.cost[rot_only], 0.4 * res.f_R[rot_only], rtol=1e-12, atol=0)
+    # The projected rotations are the measured ones; translations follow from the kinematics.
+    np.testing.assert_allclose(
+        res.T_S0_C_projected[rot_only][..., :3, :3], T[rot_only][..., :3, :3], atol=1e-9, rtol=0
+    )
+    if not extensible:
+        np.testing.assert_allclose(res.T_S0_C_projected, camera_poses(q, robot), atol=1e-9, rtol=0)
+
+
 def test_batched_recovers_bends_beyond_pi() -> None:
     # The measured rotation alone cannot tell θ from 2π − θ; the start picks the branch that fits.
     robot = make_robot(1, True, seed=5)

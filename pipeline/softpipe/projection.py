@@ -14,6 +14,14 @@ Levenberg–Marquardt on the residual vector (docs/method.md, "least-squares rea
 so LM minimises ``f_t² + λ_R² f_R²``; the reported cost is ``f_t + λ_R f_R`` (eqs. 6, 7) at the
 solution. Inextensible segments fit (Δx, Δy) with δL pinned to 0.
 
+A measured pose whose rotation is finite but whose translation is NaN is a *rotation-only*
+measurement (a camera orientation from rotation-only visual odometry, where monocular SLAM has
+no parallax to triangulate with): its translation residual is dropped, so the fit minimises
+``λ_R² f_R²`` alone. For a segment's camera the bending (Δx, Δy) is fixed by the rotation
+(θ = ρ|Δ|/d and the bending plane), so an inextensible segment is still fully determined; δL
+is not (rotation does not depend on it) and keeps its initial value, 0. ``f_t`` is NaN there
+and the cost is ``λ_R f_R``.
+
 Two solvers give the same answer (to < 1e-8 m on the same input):
 
 - ``method="batched"``: LM vectorised over all frames with the analytic Jacobian, per-frame
@@ -54,7 +62,9 @@ class ProjectionResult:
 
     - ``q`` (N, nS, 3): fitted ``(Δx, Δy, δL)`` per segment, m; NaN where untracked.
     - ``cost`` (N, nS): ``f_t + λ_R f_R`` at the solution (m + λ_R · dimensionless).
-    - ``f_t`` (N, nS): translation residual norm, m; ``f_R`` (N, nS): rotation residual Frobenius norm.
+    - ``f_t`` (N, nS): translation residual norm, m (NaN for rotation-only frames); ``f_R`` (N, nS):
+      rotation residual Frobenius norm.
+    - ``rotation_only`` (N, nS) bool: the frame's camera had a rotation but no translation.
     - ``converged`` (N, nS) bool: the solver's convergence test passed (False where untracked).
     - ``iterations`` (N, nS) int: LM iterations (batched) or residual evaluations (scipy).
     - ``T_S0_C_projected`` (N, nC, 4, 4): camera poses in S0 from the fitted q; NaN where untracked.
@@ -64,6 +74,7 @@ class ProjectionResult:
     cost: FloatArray
     f_t: FloatArray
     f_R: FloatArray
+    rotation_only: NDArray[np.bool_]
     converged: NDArray[np.bool_]
     iterations: NDArray[np.int64]
     T_S0_C_projected: FloatArray
@@ -108,7 +119,9 @@ class _SegmentProblem:
         self.mount = np.asarray(cam.T_mount)
         self.n_params = 3 if seg.extensible else 2
         self.lam = lambda_R
-        self.target_t = target[..., :3, 3]
+        # Rotation-only frames (NaN translation) have weight 0 on the translation residual.
+        self.w_t: FloatArray = np.asarray(np.all(np.isfinite(target[..., :3, 3]), axis=-1), dtype=np.float64)
+        self.target_t = np.where(self.w_t[..., None] > 0, target[..., :3, 3], 0.0)
         self.target_R = target[..., :3, :3].reshape(*target.shape[:-2], 9)
 
     def full_q(self, x: FloatArray) -> FloatArray:
@@ -122,13 +135,14 @@ class _SegmentProblem:
         P = T @ self.mount
         n = x.shape[0]
         r = np.empty((n, 12))
-        r[:, :3] = P[:, :3, 3] - self.target_t[idx]
+        w = self.w_t[idx, None]
+        r[:, :3] = (P[:, :3, 3] - self.target_t[idx]) * w
         r[:, 3:] = self.lam * (P[:, :3, :3].reshape(n, 9) - self.target_R[idx])
         if not jacobian:
             return r, np.empty(0)
         dP = dT[:, : self.n_params] @ self.mount  # (n, p, 4, 4)
         J = np.empty((n, 12, self.n_params))
-        J[:, :3, :] = np.swapaxes(dP[:, :, :3, 3], 1, 2)
+        J[:, :3, :] = np.swapaxes(dP[:, :, :3, 3], 1, 2) * w[:, :, None]
         J[:, 3:, :] = self.lam * np.swapaxes(dP[:, :, :3, :3].reshape(n, self.n_params, 9), 1, 2)
         return r, J
 
@@ -154,7 +168,9 @@ class _BatchProblem:
         self.lam = lambda_R
         mount = np.asarray(cam.T_mount)
         self.t_mount = mount[:3, 3].copy()
-        self.target_t = np.ascontiguousarray(target[:, :3, 3].T)  # (3, n)
+        # 0 for rotation-only frames
+        self.w_t: FloatArray = np.asarray(np.all(np.isfinite(target[:, :3, 3]), axis=1), dtype=np.float64)
+        self.target_t = np.ascontiguousarray(np.where(self.w_t[:, None] > 0, target[:, :3, 3], 0.0).T)
         self.target_R = np.ascontiguousarray(
             np.moveaxis(target[:, :3, :3] @ mount[:3, :3].T, 0, -1).reshape(9, -1)
         )  # (9, n)
@@ -173,19 +189,22 @@ class _BatchProblem:
         R, t, dR, dt = _pcc_soa(a, b, L, jacobian)
         tt = self.target_t if idx is None else self.target_t[:, idx]
         tR = self.target_R if idx is None else self.target_R[:, idx]
+        w = self.w_t if idx is None else self.w_t[idx]
         n = a.shape[0]
         tm = self.t_mount
         r = np.empty((12, n))
-        r[:3] = R[:, 0] * tm[0] + R[:, 1] * tm[1] + R[:, 2] * tm[2] + t - tt
+        r[:3] = (R[:, 0] * tm[0] + R[:, 1] * tm[1] + R[:, 2] * tm[2] + t - tt) * w
         r[3:] = self.lam * (R.reshape(9, n) - tR)
         if not jacobian:
             return r, np.empty(0)
         J = np.zeros((self.n_params, 12, n))
         for j in range(2):
-            J[j, :3] = (dR[j, :, 0] * tm[0] + dR[j, :, 1] * tm[1] + dR[j, :, 2] * tm[2] + dt[j]) * self.scale
+            J[j, :3] = (dR[j, :, 0] * tm[0] + dR[j, :, 1] * tm[1] + dR[j, :, 2] * tm[2] + dt[j]) * (
+                self.scale * w
+            )
             J[j, 3:] = (self.lam * self.scale) * dR[j].reshape(9, n)
         if self.n_params == 3:
-            J[2, :3] = dt[2] * self.fraction
+            J[2, :3] = dt[2] * (self.fraction * w)
         return r, J
 
 
@@ -218,12 +237,30 @@ def _initial_guess(prob: _SegmentProblem, target: FloatArray) -> FloatArray:
             L_c = dist / np.sqrt(np.maximum(2.0 * f1, 1e-12))
             # Keep the guess inside the model's domain (arc length > 0).
             x[:, 2] = np.maximum(L_c / prob.fraction - prob.L0, -0.9 * prob.L0)
+            x[~np.isfinite(dist), 2] = 0.0  # rotation only: nothing measures δL
         r = prob.residual(x, all_idx, False)[0]
         c = np.einsum("ij,ij->i", r, r)
-        better = c < best_c
+        # Ties (a rotation-only frame: both branches give the same rotation) keep θ_č <= π.
+        better = c < best_c - 1e-12 * (1.0 + np.where(np.isfinite(best_c), best_c, 0.0))
         best_x[better] = x[better]
         best_c[better] = c[better]
     return best_x
+
+
+def _fold_rotation_only(x: FloatArray, prob: _SegmentProblem, idx: NDArray[np.intp]) -> None:
+    """Report rotation-only fits (frames ``idx`` of x (N, p), in place) with the camera's θ_č <= π.
+
+    A rotation cannot tell θ_č from 2π − θ_č with the bending direction flipped (both are the same
+    rotation), and a warm-started solver may land on either; the smaller bend is the one kept.
+    """
+    if idx.size == 0:
+        return
+    delta = x[idx, :2]
+    theta_c = prob.fraction * np.hypot(delta[:, 0], delta[:, 1]) / prob.d
+    fold = theta_c > math.pi
+    if np.any(fold):
+        factor = -(2.0 * math.pi - theta_c[fold]) / theta_c[fold]
+        x[idx[fold], :2] = delta[fold] * factor[:, None]
 
 
 def _solve_spd(A: FloatArray, g: FloatArray) -> FloatArray:
@@ -296,7 +333,9 @@ def _lm_batched(
         done = np.abs(g).max(axis=0) <= _GTOL
         # Marquardt's scaling: damp each parameter relative to its own curvature, since the
         # Δ columns of J are ~30x the δL column (1/d against 1).
-        D = mu * A[diag, diag]
+        # A parameter without curvature (δL of a rotation-only frame: rotation does not depend on
+        # it, so its column of J and its gradient are 0) gets a unit damping: its step is then 0.
+        D = mu * A[diag, diag] + (A[diag, diag] == 0.0)
         A_damped = A.copy()
         A_damped[diag, diag] += D
         h = _solve_spd(A_damped, -g)
@@ -355,8 +394,15 @@ def _fit_scipy(
 
         # xtol is the same relative-step test as the batched path's; ftol and gtol at machine
         # epsilon leave it in charge.
+        start = x_prev.copy()
+        if prob.n_params == 3 and prob.w_t[k] == 0.0:
+            start[2] = 0.0  # rotation only: δL is not measured and stays at its nominal 0
+        if np.abs(start).max() < 1e-12:
+            # MINPACK's first trust region is 100 ‖x0‖ (100 only when x0 = 0): a start at
+            # rounding level (a straight frame's fit) would stop it at once on the step test.
+            start[:] = 0.0
         sol = least_squares(
-            fun, x_prev, jac=jac, method="lm", xtol=xtol, ftol=eps, gtol=eps, max_nfev=max_iterations * 10
+            fun, start, jac=jac, method="lm", xtol=xtol, ftol=eps, gtol=eps, max_nfev=max_iterations * 10
         )
         x[k] = sol.x
         converged[k] = bool(sol.status > 0)
@@ -399,11 +445,13 @@ def project(
     """Fit the PCC configuration to measured camera poses, frame by frame (Algorithm 1).
 
     ``T_S0_C`` (N, nC, 4, 4): measured poses of the robot's cameras (in ``robot.cameras`` order)
-    in S0, m. A pose holding NaN marks an untracked frame: that segment and every segment distal
-    to it get NaN q and ``converged=False`` for that frame. ``lambda_R`` weighs the rotation
-    residual (eq. 6). ``xtol`` is the relative step tolerance of both solvers: a frame stops
-    when its LM step is below ``xtol (‖q‖ + xtol)`` (MINPACK's test). ``max_iterations`` bounds
-    the LM iterations per frame (scipy: 10x as many residual evaluations).
+    in S0, m. A pose holding NaN in its rotation marks an untracked frame: that segment and every
+    segment distal to it get NaN q and ``converged=False`` for that frame. A pose with a finite
+    rotation and NaN translation is fitted on its rotation alone (module doc). ``lambda_R``
+    weighs the rotation residual (eq. 6). ``xtol`` is the relative step tolerance of both
+    solvers: a frame stops when its LM step is below ``xtol (‖q‖ + xtol)`` (MINPACK's test).
+    ``max_iterations`` bounds the LM iterations per frame (scipy: 10x as many residual
+    evaluations).
 
     Raises ProjectionError when a segment has no camera or several; ArgumentError on a wrong
     shape, inf values, poses that are not rigid transforms, or bad options.
@@ -416,9 +464,16 @@ def project(
         raise ArgumentError(f"xtol: expected a number in [2.2e-16, 1), found {xtol!r}")
     cams = segment_cameras(robot)
     N, nS = T.shape[0], robot.n_segments
-    tracked = np.all(np.isfinite(T), axis=(2, 3))  # (N, nC)
+    # A camera counts as measured when its rotation (and last row) is finite; a NaN translation
+    # makes it a rotation-only measurement.
+    tracked: NDArray[np.bool_] = np.all(np.isfinite(T[:, :, :3, :3]), axis=(2, 3)) & np.all(
+        np.isfinite(T[:, :, 3, :]), axis=2
+    )
+    has_t: NDArray[np.bool_] = tracked & np.all(np.isfinite(T[:, :, :3, 3]), axis=2)  # (N, nC)
     if np.any(tracked):
-        check_transform("T_S0_C (tracked frames)", T[tracked])
+        checked = T[tracked].copy()
+        checked[..., :3, 3] = np.nan_to_num(checked[..., :3, 3])
+        check_transform("T_S0_C (tracked frames)", checked)
 
     q = np.full((N, nS, 3), np.nan)
     converged = np.zeros((N, nS), dtype=bool)
@@ -443,22 +498,25 @@ def project(
                 x[idx], converged[idx, i], iterations[idx, i] = _lm_batched(batch, x0, max_iterations, xtol)
         else:
             x, converged[:, i], iterations[:, i] = _fit_scipy(prob, valid, xtol, max_iterations)
+        _fold_rotation_only(x, prob, np.flatnonzero(valid & ~has_t[:, cams[i]]))
         q[:, i, : prob.n_params] = x
         q[valid, i, prob.n_params :] = 0.0
         if idx.size:
             r = prob.residual(x[idx], idx, False)[0]
-            f_t[idx, i] = np.linalg.norm(r[:, :3], axis=1)
+            f_t[idx, i] = np.where(has_t[idx, cams[i]], np.linalg.norm(r[:, :3], axis=1), np.nan)
             # Not r[3:] / λ, which fails for λ_R = 0.
             f_R[idx, i] = np.linalg.norm(prob.rotation_residual(x[idx], idx), axis=1)
             T_S0_base[idx] = (
                 T_S0_base[idx] @ _arc_transform(q[idx, i], seg.length_m, seg.delta_radius_m, 1.0, False)[0]
             )
-    cost = f_t + lam * f_R
+    rotation_only = np.isfinite(f_R) & ~np.isfinite(f_t)
+    cost = np.where(rotation_only, 0.0, f_t) + lam * f_R
     return ProjectionResult(
         q=q,
         cost=cost,
         f_t=f_t,
         f_R=f_R,
+        rotation_only=rotation_only,
         converged=converged,
         iterations=iterations,
         T_S0_C_projected=_projected_poses(q, robot),
