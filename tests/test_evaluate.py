@@ -98,6 +98,8 @@ def build(
                 "tracked_points": 100,
                 **pose_cols(slam, "slam_"),
                 **pose_cols(slam, "s0_"),
+                "bridged": False,
+                **{f"bridged_{c}": np.nan for c in ("qw", "qx", "qy", "qz")},
             }
         )[posed],
     )
@@ -171,6 +173,12 @@ def evaluated_frames() -> np.ndarray:
     return k[(k >= T0) & (k != GT_INVALID) & (k != SLAM_LOST) & (k != NOT_PROJECTED)]
 
 
+def projected_frames() -> np.ndarray:
+    """The frames 'projected' is scored on: SLAM's lost frame has a projected pose too."""
+    k = np.arange(N)
+    return k[(k >= T0) & (k != GT_INVALID) & (k != NOT_PROJECTED)]
+
+
 def test_golden_numbers(tmp_path: Path) -> None:
     processed, interim = build(tmp_path)
     out = tmp_path / "report"
@@ -181,6 +189,7 @@ def test_golden_numbers(tmp_path: Path) -> None:
     cam = doc["cameras"]["tip"]
     frames = evaluated_frames()
     assert cam["frames_evaluated"] == len(frames) == 32
+    assert cam["frames_evaluated_projected"] == len(projected_frames()) == 33
     assert cam["frames_total"] == N - T0
     assert (cam["frames_groundtruth_valid"], cam["frames_slam_posed"], cam["frames_projected"]) == (
         34,
@@ -196,7 +205,10 @@ def test_golden_numbers(tmp_path: Path) -> None:
     # Constant offsets: e_t = 100 |c| / l_traj; APE translation = |c|.
     assert slam["path_length_m"] == pytest.approx(length, rel=1e-12)
     assert slam["e_t_percent"] == pytest.approx(100 * 0.005 / length, rel=1e-9)
-    assert proj["e_t_percent"] == pytest.approx(100 * 0.002 / length, rel=1e-9)
+    p_proj = T[projected_frames(), :3, 3]
+    length_proj = float(np.sum(np.linalg.norm(np.diff(p_proj, axis=0), axis=1)))
+    assert proj["frames_evaluated"] == 33 and proj["path_length_m"] == pytest.approx(length_proj, rel=1e-12)
+    assert proj["e_t_percent"] == pytest.approx(100 * 0.002 / length_proj, rel=1e-9)
     assert slam["ape_translation_rmse_m"] == pytest.approx(0.005, rel=1e-9)
     # A turn by alpha about the camera's own z axis: e_R = 2 sqrt(2) sin(alpha / 2), the z axis is untouched.
     assert slam["e_R"] == pytest.approx(2 * np.sqrt(2) * np.sin(ALPHA / 2), rel=1e-9)
@@ -238,7 +250,9 @@ def test_per_frame_tables(tmp_path: Path) -> None:
     assert slam["frame"].tolist() == evaluated_frames().tolist()
     np.testing.assert_allclose(slam["e_t_m"], 0.005, rtol=1e-9)
     np.testing.assert_allclose(slam["rotation_angle_rad"], ALPHA, rtol=1e-9)
-    np.testing.assert_allclose(errors[errors["kind"] == "projected"]["e_theta_z_rad"], BETA, rtol=1e-9)
+    proj = errors[errors["kind"] == "projected"]
+    assert proj["frame"].tolist() == projected_frames().tolist()
+    np.testing.assert_allclose(proj["e_theta_z_rad"], BETA, rtol=1e-9)
     assert set(errors["kind"]) == {"slam", "projected", "oracle_sim3"}
     series, _ = tables.read_table(out / "series.parquet", tables.SERIES)
     assert len(series) == 3 * (N - T0)
@@ -341,7 +355,7 @@ def test_camera_without_enough_frames(tmp_path: Path) -> None:
     res = run_evaluate(processed, interim, EvaluateParams(), tmp_path / "report")
     cam = res.cameras["tip"]
     assert res.status == "failed" and cam["status"] == "failed" and cam["slam"] is None
-    assert "camera tip: 1 frames have ground truth, SLAM and projection together" in cam["reason"]
+    assert "camera tip: 1 frames have ground truth and a projected pose" in cam["reason"]
 
 
 def test_missing_inputs(tmp_path: Path) -> None:
@@ -388,6 +402,10 @@ def test_cli_evaluate(tmp_path: Path) -> None:
         ["evaluate", str(processed), "--interim", str(interim), "--out", str(out), "--params", str(params)],
     )
     assert res.exit_code == 0, res.output
-    assert "evaluate: camera tip: 32/35 frames" in res.stdout
+    assert (
+        "evaluate: camera tip: SLAM e_t 7.74 %" in res.stdout
+        and "on 32/35 frames; projected e_t" in res.stdout
+    )
+    assert "on 33/35 frames" in res.stdout
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["params"]["rpe_delta_frames"] == 2 and doc["cameras"]["tip"]["slam"]["rpe_delta_frames"] == 2

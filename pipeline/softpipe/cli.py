@@ -115,9 +115,11 @@ def estimate(
     est_params = parse_params(EstimateParams, values, f"{params or 'defaults'} [estimate]")
     res = run_estimate(interim_dir, est_params, out)
     for name, info in res.cameras.items():
+        bridged = info.get("bridged_fraction", 0.0)
         typer.echo(
-            f"{name}: tracked {100 * info['tracked_fraction']:.1f} %, scale {info['scale']:.4g} "
-            f"({info['scale_source']})"
+            f"{name}: tracked {100 * info['tracked_fraction']:.1f} %"
+            + (f", bridged by rotation odometry {100 * bridged:.1f} %" if bridged else "")
+            + f", scale {info['scale']:.4g} ({info['scale_source']})"
         )
     for w in res.warnings:
         typer.echo(f"warning: {w}", err=True)
@@ -148,11 +150,16 @@ def evaluate(
         if doc["status"] != "ok":
             typer.echo(f"evaluate: camera {cam}: {doc['reason']}")
             continue
+        slam, proj, total = doc["slam"], doc["projected"], doc["frames_total"]
+        slam_text = (
+            f"SLAM e_t {slam['e_t_percent']:.3g} %, e_theta_z {slam['e_theta_z_rad']:.3g} rad "
+            f"on {doc['frames_evaluated']}/{total} frames"
+            if slam
+            else f"SLAM posed {doc['frames_slam_posed']}/{total} frames (too few to score)"
+        )
         typer.echo(
-            f"evaluate: camera {cam}: {doc['frames_evaluated']}/{doc['frames_total']} frames, "
-            f"e_t {doc['slam']['e_t_percent']:.3g} % (SLAM) -> {doc['projected']['e_t_percent']:.3g} % "
-            f"(projected), e_theta_z {doc['slam']['e_theta_z_rad']:.3g} -> "
-            f"{doc['projected']['e_theta_z_rad']:.3g} rad"
+            f"evaluate: camera {cam}: {slam_text}; projected e_t {proj['e_t_percent']:.3g} %, "
+            f"e_theta_z {proj['e_theta_z_rad']:.3g} rad on {doc['frames_evaluated_projected']}/{total} frames"
         )
     typer.echo(f"evaluate: wrote {', '.join(p.name for p in res.files)} to {out} ({res.seconds:.1f} s)")
 

@@ -169,8 +169,11 @@ GROUNDTRUTH = register(
 SLAM = register(
     TableSchema(
         name="slam",
-        version=1,
-        description="Per-frame SLAM output: pose in the SLAM frame and moved into S0.",
+        version=2,
+        description=(
+            "Per-frame SLAM output: pose in the SLAM frame and moved into S0, and the camera "
+            "orientation bridged by rotation-only visual odometry where SLAM gave no pose."
+        ),
         frames="SLAM->C, S0->C",
         columns=(
             Column("backend", "string", "SLAM backend name"),
@@ -182,6 +185,23 @@ SLAM = register(
             Column("tracked_points", "int64", "map points tracked in this frame"),
             *_pose_columns("slam_", "of the camera in the SLAM frame (unscaled)"),
             *_pose_columns("s0_", "of the camera in S0 (scaled)"),
+            Column(
+                "bridged",
+                "bool",
+                "true where SLAM gave no usable pose and the orientation comes from rotation-only "
+                "visual odometry (bridged_q* columns); the projection fits these frames on rotation",
+            ),
+            *tuple(
+                Column(
+                    f"bridged_{n}",
+                    "float64",
+                    "unit quaternion component (qw >= 0) of the bridged orientation R_S0_C; "
+                    "null (NaN when read) where not bridged",
+                    "",
+                    nullable=True,
+                )
+                for n in ("qw", "qx", "qy", "qz")
+            ),
         ),
     )
 )

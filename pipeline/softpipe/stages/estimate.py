@@ -84,6 +84,17 @@ class EstimateParams(BaseModel):
         ge=0,
         description="a camera's SLAM run is stopped after this long (0: 300 s + 2 s a frame, 30 for COLMAP)",
     )
+    bridge_lost: bool = Field(
+        True,
+        description="where SLAM gives no pose, bridge the camera's orientation with rotation-only visual "
+        "odometry from the nearest SLAM poses (or the straight start) and fit those frames on rotation",
+    )
+    bridge_max_corners: int = Field(
+        400, ge=50, le=5000, description="rotation odometry: corners tracked between consecutive frames"
+    )
+    bridge_min_inliers: int = Field(
+        25, ge=8, description="rotation odometry: consistent tracks needed to measure a frame pair"
+    )
     backbone_samples: int = Field(20, ge=2, le=200, description="backbone points per segment")
     orbslam3: dict[str, Any] = Field(default_factory=dict, description="ORB-SLAM3 backend parameters")
     colmap: dict[str, Any] = Field(default_factory=dict, description="COLMAP backend parameters")
@@ -308,6 +319,99 @@ def _slam_size(width: int, height: int, max_width: int) -> tuple[int, int] | Non
     return w, h - h % 2
 
 
+# Rotation odometry's check of SLAM's tracked frames (see _bridge).
+_ANCHOR_TOL_RAD = 0.05
+_ANCHOR_DRIFT_RAD = 0.002
+
+
+def _rotation_pose(R: FloatArray, keep: NDArray[np.bool_]) -> FloatArray:
+    """(N, 4, 4) poses with rotation ``R`` and zero translation where ``keep``, NaN elsewhere."""
+    T = np.full((R.shape[0], 4, 4), np.nan)
+    T[keep] = np.eye(4)
+    T[keep, :3, :3] = R[keep]
+    return T
+
+
+def _bridge(
+    video: Path,
+    size: tuple[int, int] | None,
+    intr: Any,
+    T_S0: FloatArray,
+    state: NDArray[np.str_],
+    posed: NDArray[np.bool_],
+    t0: int,
+    T_S0_C0: FloatArray,
+    params: EstimateParams,
+) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
+    """Orientations of the trajectory frames SLAM did not track, by rotation-only visual odometry.
+
+    Anchors are the trajectory frames SLAM tracked (state ``ok``) whose rotation agrees with the
+    odometry chained from the previous anchor (within ``_ANCHOR_TOL_RAD`` plus
+    ``_ANCHOR_DRIFT_RAD`` a frame: a wrong relocalisation is typically a radian off), and the
+    straight-robot pose at t0 (DESIGN.md section 4). Everything else from t0 on is bridged,
+    including ORB-SLAM3's RECENTLY_LOST motion-model guesses, which the measured rotation beats.
+    Frame pairs are measured from t0 on only. Returns ``(R_S0_C, bridged, rejected, info)``:
+    ``rejected`` marks tracked frames dropped as anchors (their SLAM pose is not used).
+    """
+    import itertools
+
+    from softpipe.geometry import rotation_angle
+    from softpipe.slam.rotation import bridge_rotations, relative_rotations
+
+    n = len(posed)
+    images = (img for _, img in itertools.islice(_frames(video, size), t0, None))
+    rel = relative_rotations(
+        images,
+        intr.K,
+        intr.dist,
+        intr.model,
+        max_corners=params.bridge_max_corners,
+        min_inliers=params.bridge_min_inliers,
+    )
+    if len(rel.R) != n - t0:
+        raise SlamError(f"{video}: decoded {len(rel.R) + t0} frames for rotation odometry, the index has {n}")
+    relative = np.full((n, 3, 3), np.nan)
+    relative[t0 + 1 :] = rel.R[1:]
+    step_ok = np.isfinite(relative).all(axis=(1, 2))
+    candidate = posed & (state == "ok")
+    candidate[:t0] = False
+    anchor_ok = np.zeros(n, dtype=bool)
+    rejected = np.zeros(n, dtype=bool)
+    anchors = np.full((n, 3, 3), np.nan)
+    # Walk the trajectory with the odometry's prediction from the last anchor (t0: straight).
+    R_pred: FloatArray | None = T_S0[t0, :3, :3] if candidate[t0] else T_S0_C0[:3, :3]
+    since = 0
+    for k in range(t0, n):
+        if k > t0:
+            R_pred = R_pred @ relative[k].T if (R_pred is not None and step_ok[k]) else None
+            since += 1
+        if not candidate[k]:
+            continue
+        if R_pred is not None and rotation_angle(R_pred.T @ T_S0[k, :3, :3]) > (
+            _ANCHOR_TOL_RAD + _ANCHOR_DRIFT_RAD * since
+        ):
+            rejected[k] = True
+            continue
+        anchor_ok[k] = True
+        anchors[k] = T_S0[k, :3, :3]
+        R_pred, since = anchors[k], 0
+    if not anchor_ok[t0]:
+        anchors[t0] = T_S0_C0[:3, :3]
+    R, filled = bridge_rotations(anchors, relative)
+    filled &= ~anchor_ok
+    filled[:t0] = False
+    measured = rel.measured[1:]
+    info = {
+        "pairs": len(measured),
+        "pairs_measured": int(measured.sum()),
+        "median_inliers": float(np.median(rel.inliers[1:][measured])) if measured.any() else 0.0,
+        "median_residual_rad": float(np.nanmedian(rel.residual_rad[1:])) if measured.any() else None,
+        "frames_bridged": int(filled.sum()),
+        "tracked_frames_rejected": int(rejected.sum()),
+    }
+    return R, filled, rejected, info
+
+
 def _pose_frame(prefix: str, T: FloatArray) -> dict[str, FloatArray]:
     out = pose7_or_nan(T)
     return {prefix + name: out[:, j] for j, name in enumerate(POSE)}
@@ -447,7 +551,23 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 )
         T_S0_C0 = align.initial_camera_pose(robot, ci)
         T_S0 = align.slam_to_s0(T_slam, T_S0_C0, scale, tie)
-        s0_poses[cam.name] = (fdf["frame"].to_numpy(), fdf["t_ns"].to_numpy(), T_S0)
+        T_meas = T_S0
+        bridged = np.zeros(len(track), dtype=bool)
+        R_bridged = np.full((len(track), 3, 3), np.nan)
+        vo_info: dict[str, Any] = {}
+        if params.bridge_lost and not (track.state[t0:] == "ok").all():
+            t_vo = time.perf_counter()
+            R_bridged, bridged, rejected, vo_info = _bridge(
+                files.video, size, intr, T_S0, track.state, posed, t0, T_S0_C0, params
+            )
+            T_meas = T_S0.copy()
+            T_meas[rejected] = np.nan
+            T_meas[bridged] = np.eye(4)
+            T_meas[bridged, :3, :3] = R_bridged[bridged]
+            T_meas[bridged, :3, 3] = np.nan  # rotation only: the projection drops the translation residual
+            vo_info["time_s"] = round(time.perf_counter() - t_vo, 3)
+            timings[f"bridge_{cam.name}_s"] = time.perf_counter() - t_vo
+        s0_poses[cam.name] = (fdf["frame"].to_numpy(), fdf["t_ns"].to_numpy(), T_meas)
         traj = slice(t0, None)
         cam_info[cam.name] = {
             "backend": params.backend,
@@ -455,6 +575,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             "tracked_fraction": float(np.mean(track.state[traj] == "ok")),
             "tracked_fraction_all_frames": track.tracked_fraction,
             "posed_fraction": float(np.mean(posed[traj])),
+            "bridged_fraction": float(np.mean(bridged[traj])),
+            "covered_fraction": float(np.mean((posed | bridged)[traj])),
+            "rotation_odometry": json_safe(vo_info),
             "frames_total": len(track),
             "trajectory_start_frame": t0,
             "tie_frame": tie,
@@ -480,6 +603,12 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                     "tracked_points": track.tracked_points,
                     **_pose_frame("slam_", track.T_slam_C),
                     **_pose_frame("s0_", T_S0),
+                    "bridged": bridged,
+                    **{
+                        f"bridged_{k}": v
+                        for k, v in _pose_frame("", _rotation_pose(R_bridged, bridged)).items()
+                        if k.startswith("q")
+                    },
                 }
             )
         )

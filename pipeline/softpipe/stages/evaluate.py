@@ -8,9 +8,13 @@ say how well softpipe did, not how well an oracle could have done. ``oracle_sim3
 labelled as such: the SLAM poses aligned to the ground truth by Sim(3) Umeyama.
 
 Frames evaluated, per camera: the trajectory frames (from ``trajectory_start_frame`` in
-estimate.json, i.e. after the calibration move) where the ground truth is valid and both SLAM and
-the projection have a pose. ``slam`` and ``projected`` use the same frames, so the two are
-comparable (Table IV). RPE pairs consecutive evaluated frames (``rpe_delta_frames`` apart in that
+estimate.json, i.e. after the calibration move) where the ground truth is valid and, for
+``slam``, SLAM has a pose (``frames_evaluated``), for ``projected``, the projection has one
+(``frames_evaluated_projected``). Where SLAM posed every frame the two sets are the same (Table
+IV). Where it lost track, the estimate stage bridges the camera's orientation by rotation-only
+odometry and the projection still gives a shape: ``projected`` then covers those frames too, so
+it scores what the pipeline delivers over the trial, and ``frames_evaluated_projected`` says how
+much of it that is. RPE pairs consecutive evaluated frames (``rpe_delta_frames`` apart in that
 list), as evo does on associated trajectories. Projected poses live on the reference camera's
 frames (estimate's first camera); they are matched to each camera's frames by nearest time within
 half a frame period.
@@ -178,6 +182,9 @@ class CameraMetricsDoc(BaseModel):
         description="EXTRA, not a result: SLAM aligned to the ground truth by Sim(3) Umeyama"
     )
     frames_evaluated: int = Field(description="trajectory frames with ground truth, SLAM and projection")
+    frames_evaluated_projected: int = Field(
+        description="trajectory frames with ground truth and projection (those of 'projected')"
+    )
     frames_total: int = Field(description="trajectory frames of the camera (from trajectory_start_frame)")
     frames_groundtruth_valid: int
     frames_slam_posed: int
@@ -185,6 +192,9 @@ class CameraMetricsDoc(BaseModel):
     trajectory_start_frame: int
     backend: str
     tracked_fraction: float | None = Field(description="from estimate.json: trajectory frames tracked")
+    covered_fraction: float | None = Field(
+        description="from estimate.json: trajectory frames SLAM posed or rotation odometry bridged"
+    )
     scale: float | None = Field(description="from estimate.json: metres per SLAM unit")
     scale_source: str
     sync_offset_s: float | None = Field(description="t_mocap = t_camera + offset_s (ingest.json)")
@@ -369,6 +379,8 @@ def _evaluate_camera(
     ]
     common = gt_ok & slam_ok & proj_ok
     n = int(common.sum())
+    with_proj = gt_ok & proj_ok
+    n_proj = int(with_proj.sum())
     entry: dict[str, Any] = {
         "status": "ok",
         "reason": "",
@@ -376,6 +388,7 @@ def _evaluate_camera(
         "projected": None,
         "oracle_sim3": None,
         "frames_evaluated": n,
+        "frames_evaluated_projected": n_proj,
         "frames_total": len(frame),
         "frames_groundtruth_valid": int(gt_ok.sum()),
         "frames_slam_posed": int(slam_ok.sum()),
@@ -383,16 +396,17 @@ def _evaluate_camera(
         "trajectory_start_frame": t0,
         "backend": str(cam_info.get("backend", "")),
         "tracked_fraction": _num(cam_info.get("tracked_fraction")),
+        "covered_fraction": _num(cam_info.get("covered_fraction", cam_info.get("posed_fraction"))),
         "scale": _num(cam_info.get("scale")),
         "scale_source": str(cam_info.get("scale_source", "")),
         "sync_offset_s": _num(sync.get("offset_s")),
         "sync_confidence": _num(sync.get("confidence")),
     }
     errors: list[pd.DataFrame] = []
-    if n < 2:
+    if n_proj < 2:
         entry["status"] = "failed"
         entry["reason"] = (
-            f"camera {cam}: {n} frames have ground truth, SLAM and projection together "
+            f"camera {cam}: {n_proj} frames have ground truth and a projected pose "
             f"(of {len(frame)} trajectory frames: {int(gt_ok.sum())} with valid ground truth, "
             f"{int(slam_ok.sum())} posed by SLAM, {int(proj_ok.sum())} projected); at least 2 are needed"
         )
@@ -400,18 +414,22 @@ def _evaluate_camera(
     fr, tn, gt = frame[common], t_ns[common], T_gt[common]
     delta = params.rpe_delta_frames
     try:
-        c_slam = compare_poses(gt, T_slam[common], "none", delta)
-        c_proj = compare_poses(gt, T_proj[common], "none", delta)
+        c_proj = compare_poses(T_gt[with_proj], T_proj[with_proj], "none", delta)
+        c_slam = compare_poses(gt, T_slam[common], "none", delta) if n >= 2 else None
     except EvaluationError as err:  # e.g. a motionless camera: e_t is undefined; the trial goes on
         entry["status"] = "failed"
         entry["reason"] = f"camera {cam}: {err}"
         return entry, errors, series
+    entry["projected"] = _pose_doc(c_proj, n_proj)
+    errors.append(
+        _error_rows(
+            cam, "projected", frame[with_proj], t_ns[with_proj], T_gt[with_proj], c_proj, T_proj[with_proj]
+        )
+    )
+    if c_slam is None:  # SLAM posed fewer than 2 of the frames: nothing to score it on
+        return entry, errors, series
     entry["slam"] = _pose_doc(c_slam, n)
-    entry["projected"] = _pose_doc(c_proj, n)
-    errors += [
-        _error_rows(cam, "slam", fr, tn, gt, c_slam, T_slam[common]),
-        _error_rows(cam, "projected", fr, tn, gt, c_proj, T_proj[common]),
-    ]
+    errors.insert(0, _error_rows(cam, "slam", fr, tn, gt, c_slam, T_slam[common]))
     try:
         c_oracle = compare_poses(gt, T_slam[common], "sim3", delta)
     except EvaluationError as err:  # degenerate (e.g. collinear) positions: no Sim(3) fit exists

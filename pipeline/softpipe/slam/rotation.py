@@ -1,0 +1,219 @@
+"""Rotation-only visual odometry: camera orientation where monocular SLAM has lost its track.
+
+Monocular SLAM triangulates new map points from the camera's translation. A short robot bends
+its tip camera through large angles while moving it only centimetres: the view sweeps onto
+unmapped surfaces with too little baseline to triangulate them, and the tracker loses the map
+(ORB-SLAM3 skips keyframe pairs whose baseline is below 1 % of the scene depth). The camera's
+*rotation* between consecutive frames stays measurable in exactly that regime: with the
+translation small against the scene depth, the bearings of the same scene points in two frames
+differ by a rotation, ``b_k = R_{C_k C_{k-1}} b_{k-1}``.
+
+:func:`relative_rotations` measures that rotation for every pair of consecutive frames: corners
+(``cv2.goodFeaturesToTrack``) followed by pyramidal Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``)
+with a forward-backward check, undistorted to bearings (``cv2.undistortPoints``), outliers
+rejected by a RANSAC homography on the normalised points (``cv2.findHomography``, which is the
+rotation itself when the translation is negligible), and the rotation fitted to the inlier
+bearings in closed form (Kabsch / orthogonal Procrustes, by SVD).
+
+:func:`bridge_rotations` fills the frames SLAM did not pose: each gap is chained from the
+anchors on its sides (SLAM-posed frames, or the known straight-robot pose at t0), and a gap
+with anchors on both sides has the chain's disagreement at the far anchor spread along it
+(geodesically, in proportion to the frame index), so that drift does not pile up at one end.
+
+For a PCC segment the camera's rotation alone fixes the bending (Δx, Δy), which is what the
+projection uses these frames for (``softpipe.projection``, rotation-only measurements).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation, Slerp
+
+from softpipe.errors import ArgumentError
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["RelativeRotations", "bridge_rotations", "kabsch_rotation", "relative_rotations"]
+
+
+@dataclass(frozen=True, eq=False)
+class RelativeRotations:
+    """Rotations between consecutive frames, N frames.
+
+    - ``R`` (N, 3, 3): ``R[k] = R_{C_k C_{k-1}}`` (bearings of frame k-1 to frame k); ``R[0]`` and
+      pairs that could not be measured are NaN.
+    - ``inliers`` (N,) int: feature pairs the rotation was fitted to (0 where unmeasured).
+    - ``residual_rad`` (N,) float: RMS angle between the fitted and the observed bearings.
+    """
+
+    R: FloatArray
+    inliers: NDArray[np.int64]
+    residual_rad: FloatArray
+
+    @property
+    def measured(self) -> NDArray[np.bool_]:
+        return np.asarray(np.isfinite(self.R).all(axis=(1, 2)))
+
+
+def kabsch_rotation(a: FloatArray, b: FloatArray) -> FloatArray:
+    """The rotation R minimising ``sum |b_i - R a_i|^2`` for (m, 3) vectors a, b (m >= 2)."""
+    H = a.T @ b
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    return np.asarray(Vt.T @ np.diag([1.0, 1.0, d]) @ U.T)
+
+
+def _bearings(pts: FloatArray, K: FloatArray, dist: FloatArray, model: str) -> FloatArray:
+    """Unit bearing vectors (m, 3) of pixel points (m, 2)."""
+    src = pts.reshape(-1, 1, 2).astype(np.float64)
+    if model == "equidistant":
+        norm = cv2.fisheye.undistortPoints(src, K, dist[:4])
+    else:
+        norm = cv2.undistortPoints(src, K, dist)
+    xy = norm.reshape(-1, 2)
+    b = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
+    return np.asarray(b / np.linalg.norm(b, axis=1, keepdims=True))
+
+
+def relative_rotations(
+    frames: Iterable[NDArray[np.uint8]],
+    K: FloatArray,
+    dist: FloatArray,
+    model: str = "radtan",
+    *,
+    max_corners: int = 500,
+    min_inliers: int = 25,
+    fb_max_px: float = 1.0,
+    ransac_px: float = 1.5,
+) -> RelativeRotations:
+    """Measure the rotation between each pair of consecutive grayscale frames (see module doc).
+
+    ``K`` (3, 3) and ``dist`` are the intrinsics at the frames' resolution (``model`` "radtan" or
+    "equidistant"). A pair with fewer than ``min_inliers`` consistent feature tracks is left NaN.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    dist = np.asarray(dist, dtype=np.float64).reshape(-1)
+    if K.shape != (3, 3):
+        raise ArgumentError(f"K: expected a 3x3 camera matrix, found shape {K.shape}")
+    if model not in ("radtan", "equidistant"):
+        raise ArgumentError(f"model: expected 'radtan' or 'equidistant', found {model!r}")
+    f = float(np.sqrt(K[0, 0] * K[1, 1]))
+    Rs: list[FloatArray] = []
+    inliers: list[int] = []
+    residuals: list[float] = []
+    nan3 = np.full((3, 3), np.nan)
+    prev: NDArray[np.uint8] | None = None
+    lk = {
+        "winSize": (21, 21),
+        "maxLevel": 3,
+        "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
+    }
+    for image in frames:
+        img = np.ascontiguousarray(image)
+        if img.ndim != 2 or img.dtype != np.uint8:
+            raise ArgumentError(f"frames: expected 2-D uint8 grayscale images, found {img.dtype} {img.shape}")
+        if prev is None:
+            Rs.append(nan3)
+            inliers.append(0)
+            residuals.append(np.nan)
+            prev = img
+            continue
+        R, n_in, res = nan3, 0, np.nan
+        p0 = cv2.goodFeaturesToTrack(prev, maxCorners=max_corners, qualityLevel=0.01, minDistance=8)
+        if p0 is not None and len(p0) >= min_inliers:
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, p0, None, **lk)  # type: ignore[call-overload]
+            pb, st_b, _ = cv2.calcOpticalFlowPyrLK(img, prev, p1, None, **lk)  # type: ignore[call-overload]
+            ok = (st.reshape(-1) == 1) & (st_b.reshape(-1) == 1)
+            ok &= np.linalg.norm((pb - p0).reshape(-1, 2), axis=1) < fb_max_px
+            if int(ok.sum()) >= min_inliers:
+                a = _bearings(p0.reshape(-1, 2)[ok], K, dist, model)
+                b = _bearings(p1.reshape(-1, 2)[ok], K, dist, model)
+                # The homography of normalised points is the rotation when translation is negligible;
+                # RANSAC on it sorts out the mistracked corners and the moving or near-parallax ones.
+                _, mask = cv2.findHomography(
+                    a[:, :2] / a[:, 2:], b[:, :2] / b[:, 2:], cv2.RANSAC, ransac_px / f
+                )
+                keep = mask.reshape(-1).astype(bool) if mask is not None else np.zeros(len(a), bool)
+                if int(keep.sum()) >= min_inliers:
+                    R = kabsch_rotation(a[keep], b[keep])
+                    err = np.einsum("ij,ij->i", b[keep], a[keep] @ R.T)
+                    res = float(np.sqrt(np.mean(np.arccos(np.clip(err, -1.0, 1.0)) ** 2)))
+                    n_in = int(keep.sum())
+        Rs.append(R)
+        inliers.append(n_in)
+        residuals.append(res)
+        prev = img
+    return RelativeRotations(
+        R=np.array(Rs, dtype=np.float64).reshape(-1, 3, 3),
+        inliers=np.array(inliers, dtype=np.int64),
+        residual_rad=np.array(residuals, dtype=np.float64),
+    )
+
+
+def bridge_rotations(R_anchor: FloatArray, relative: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Orientations for every frame from anchors and frame-to-frame rotations.
+
+    ``R_anchor`` (N, 3, 3): ``R_S0_C`` where known (SLAM-posed frames, the straight-robot pose),
+    NaN elsewhere. ``relative`` (N, 3, 3): :attr:`RelativeRotations.R` (``R[k] = R_{C_k C_{k-1}}``).
+    Returns ``(R_S0_C (N, 3, 3), bridged (N,))``: anchors unchanged, gap frames chained from the
+    nearest anchors (both sides when both are reachable, the disagreement spread along the gap),
+    NaN where no anchor is reachable through measured pairs; ``bridged`` marks the filled frames.
+    """
+    R_anchor = np.asarray(R_anchor, dtype=np.float64)
+    relative = np.asarray(relative, dtype=np.float64)
+    n = R_anchor.shape[0]
+    if R_anchor.shape != (n, 3, 3) or relative.shape != (n, 3, 3):
+        raise ArgumentError(
+            "R_anchor and relative: expected two (N, 3, 3) arrays, "
+            f"found {R_anchor.shape} and {relative.shape}"
+        )
+    known: NDArray[np.bool_] = np.all(np.isfinite(R_anchor), axis=(1, 2))
+    step_ok: NDArray[np.bool_] = np.all(np.isfinite(relative), axis=(1, 2))
+    out = R_anchor.copy()
+    bridged = np.zeros(n, dtype=bool)
+    k = 0
+    while k < n:
+        if known[k]:
+            k += 1
+            continue
+        lo = k
+        while k < n and not known[k]:
+            k += 1
+        hi = k  # gap frames lo .. hi-1; anchors at lo-1 and hi when they exist
+        fwd = np.full((hi - lo, 3, 3), np.nan)
+        if lo > 0:
+            R = R_anchor[lo - 1]
+            for j in range(lo, hi):
+                if not step_ok[j]:
+                    break
+                R = R @ relative[j].T  # R_S0_Cj = R_S0_C(j-1) R_{C(j-1) Cj}
+                fwd[j - lo] = R
+        bwd = np.full((hi - lo, 3, 3), np.nan)
+        if hi < n:
+            R = R_anchor[hi]
+            for j in range(hi - 1, lo - 1, -1):
+                if not step_ok[j + 1]:
+                    break
+                R = R @ relative[j + 1]  # R_S0_Cj = R_S0_C(j+1) R_{C(j+1) Cj}
+                bwd[j - lo] = R
+        f_ok: NDArray[np.bool_] = np.all(np.isfinite(fwd), axis=(1, 2))
+        b_ok: NDArray[np.bool_] = np.all(np.isfinite(bwd), axis=(1, 2))
+        both = f_ok & b_ok
+        if np.any(both):
+            # Blend the two chains geodesically: weight of the backward chain grows along the gap.
+            at = np.flatnonzero(both)
+            w = (at + 1.0) / (hi - lo + 1.0)
+            for i, wi in zip(at.tolist(), w.tolist(), strict=True):
+                pair = Rotation.from_matrix(np.stack([fwd[i], bwd[i]]))
+                out[lo + i] = Slerp([0.0, 1.0], pair)([wi]).as_matrix()[0]
+        only_f = f_ok & ~b_ok
+        only_b = b_ok & ~f_ok
+        out[lo + np.flatnonzero(only_f)] = fwd[only_f]
+        out[lo + np.flatnonzero(only_b)] = bwd[only_b]
+        bridged[lo:hi] = f_ok | b_ok
+    return out, bridged
