@@ -104,6 +104,53 @@ def test_replayed_truth_recovers_the_configuration(tiny_raw: Path, tmp_path: Pat
     assert m["projected"]["e_t_percent"] == pytest.approx(e_t, rel=1e-9)
 
 
+@pytest.mark.parametrize("bridge", [True, False])
+def test_frames_missing_from_slam_are_bridged_by_rotation_odometry(
+    tiny_raw: Path, tmp_path: Path, bridge: bool
+) -> None:
+    """A trajectory file with 20 frames cut out: rotation odometry on the video fills them."""
+    from softpipe.geometry import matrix_from_quat_wxyz, rotation_angle
+    from softpipe.sources.trajectory import Trajectory, write_tum
+    from softpipe.stages.estimate import EstimateParams, run_estimate
+    from softpipe.stages.ingest import IngestParams, run_ingest
+
+    interim = tmp_path / "interim"
+    run_ingest(tiny_raw / "tiny", IngestParams(), interim)
+    frames = pd.read_parquet(interim / "frames.parquet").sort_values("frame")
+    truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
+    T_S0_C = transform_from_pose7(truth[POSE].to_numpy())
+    gap = (truth["frame"] >= 50) & (truth["frame"] < 70)
+    keep = ~gap.to_numpy()
+    tum = tmp_path / "tip.tum"
+    t_cam = frames["t_camera_ns"].to_numpy()[truth["frame"].to_numpy()]
+    write_tum(tum, Trajectory(t_cam[keep], T_S0_C[keep]))
+    processed = tmp_path / "processed"
+    params = EstimateParams(backend="replay", replay={"tip": str(tum)}, bridge_lost=bridge)
+    info = run_estimate(interim, params, processed).cameras["tip"]
+    assert info["tracked_fraction"] == pytest.approx(40 / 60)
+    shape = pd.read_parquet(processed / "shape.parquet").set_index("frame")
+    slam = pd.read_parquet(processed / "slam.parquet").set_index("frame")
+    cut = list(range(50, 70))
+    if not bridge:
+        assert info["bridged_fraction"] == 0.0 and not slam["bridged"].any()
+        assert shape.loc[cut, "dx"].isna().all()
+        return
+    assert info["bridged_fraction"] == pytest.approx(20 / 60) and info["covered_fraction"] == 1.0
+    assert info["rotation_odometry"]["pairs_measured"] == info["rotation_odometry"]["pairs"] == 59
+    assert slam.loc[cut, "bridged"].all() and not slam.drop(index=cut)["bridged"].any()
+    assert slam.loc[cut, "s0_qw"].isna().all()  # SLAM's own columns stay empty there
+    R_b = matrix_from_quat_wxyz(
+        slam.loc[cut, ["bridged_qw", "bridged_qx", "bridged_qy", "bridged_qz"]].to_numpy()
+    )
+    R_t = T_S0_C[gap.to_numpy(), :3, :3]
+    assert rotation_angle(np.einsum("nji,njk->nik", R_b, R_t)).max() < 0.01
+    q_true = pd.read_parquet(tiny_raw / "tiny" / "truth" / "q.parquet").set_index("frame")
+    # The bending is recovered from the rotation alone; the elongation is not measured there (0).
+    assert np.abs(shape.loc[cut, "dx"] - q_true.loc[cut, "dx"]).max() < 5e-4
+    assert np.abs(shape.loc[cut, "dy"] - q_true.loc[cut, "dy"]).max() < 5e-4
+    assert (shape.loc[cut, "dl"] == 0.0).all()
+
+
 def test_pipeline_end_to_end_with_orbslam3(tiny_raw: Path, tmp_path: Path) -> None:
     pytest.importorskip("pyorbslam3")
     from softpipe.stages.report import ReportParams, run_report

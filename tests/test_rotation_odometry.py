@@ -1,0 +1,126 @@
+"""Rotation-only visual odometry (softpipe.slam.rotation) against known rotations."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from softpipe.errors import ArgumentError
+from softpipe.geometry import rotation_angle
+from softpipe.slam.rotation import bridge_rotations, kabsch_rotation, relative_rotations
+
+W, H = 320, 240
+K = np.array([[260.0, 0.0, 160.0], [0.0, 260.0, 120.0], [0.0, 0.0, 1.0]])
+
+
+def texture(seed: int = 0) -> np.ndarray:
+    """A wide, corner-rich image: blurred noise plus random rectangles, 3x the view in each direction."""
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.integers(0, 255, (3 * H, 3 * W)).astype(np.uint8), (0, 0), 2.0)
+    for _ in range(300):
+        x, y = int(rng.integers(0, 3 * W - 20)), int(rng.integers(0, 3 * H - 20))
+        w, h = (int(v) for v in rng.integers(5, 40, 2))
+        cv2.rectangle(img, (x, y), (x + w, y + h), int(rng.integers(0, 255)), -1)
+    return np.asarray(img)
+
+
+def view(tex: np.ndarray, R_C_ref: np.ndarray) -> np.ndarray:
+    """The image of a camera turned by R_C_ref from a reference camera that sees ``tex`` (a plane at
+    infinity: pure rotation, exactly the homography K R K^-1)."""
+    K_tex = K.copy()
+    K_tex[0, 2] += W
+    K_tex[1, 2] += H  # the reference view is the centre of the texture
+    Hmat = K @ R_C_ref @ np.linalg.inv(K_tex)
+    return np.asarray(cv2.warpPerspective(tex, Hmat, (W, H), flags=cv2.INTER_LINEAR))
+
+
+def turning_sequence(n: int, seed: int = 1) -> np.ndarray:
+    """(n, 3, 3) R_C_ref of a camera turning smoothly, up to ~0.3 rad, about all three axes."""
+    t = np.linspace(0.0, 1.0, n)
+    rotvec = np.stack([0.25 * np.sin(2 * np.pi * t), 0.2 * np.sin(np.pi * t), 0.15 * t], axis=1)
+    return np.asarray(Rotation.from_rotvec(rotvec).as_matrix())
+
+
+def test_kabsch_recovers_a_rotation() -> None:
+    rng = np.random.default_rng(0)
+    R = Rotation.from_rotvec([0.3, -0.2, 0.9]).as_matrix()
+    a = rng.normal(size=(50, 3))
+    b = a @ R.T
+    np.testing.assert_allclose(kabsch_rotation(a, b), R, atol=1e-12)
+    # A reflection is never returned, even for points that would prefer one.
+    assert np.linalg.det(kabsch_rotation(a, -b)) == pytest.approx(1.0)
+
+
+def test_relative_rotations_match_the_warps() -> None:
+    tex = texture()
+    R_seq = turning_sequence(12)
+    frames = [view(tex, R) for R in R_seq]
+    rel = relative_rotations(frames, K, np.zeros(5))
+    assert np.isnan(rel.R[0]).all() and rel.inliers[0] == 0
+    assert rel.measured[1:].all() and (rel.inliers[1:] >= 50).all()
+    truth = np.einsum("nij,nkj->nik", R_seq[1:], R_seq[:-1])  # R_{C_k C_{k-1}} = R_k R_{k-1}^T
+    err = rotation_angle(np.einsum("nji,njk->nik", rel.R[1:], truth))
+    # Sub-pixel tracking at f = 260 px: well below a milliradian per pair.
+    assert err.max() < 1e-3
+    assert np.nanmax(rel.residual_rad[1:]) < 2e-3
+
+
+def test_unmatched_pair_is_left_unmeasured() -> None:
+    tex = texture()
+    frames = [view(tex, np.eye(3)), np.zeros((H, W), np.uint8), view(tex, np.eye(3))]
+    rel = relative_rotations(frames, K, np.zeros(5))
+    assert not rel.measured[1] and not rel.measured[2] and rel.inliers[1] == 0
+
+
+def test_relative_rotations_bad_input() -> None:
+    with pytest.raises(ArgumentError, match="3x3 camera matrix"):
+        relative_rotations([], np.eye(2), np.zeros(5))
+    with pytest.raises(ArgumentError, match="grayscale"):
+        relative_rotations([np.zeros((4, 4, 3), np.uint8)], K, np.zeros(5))
+
+
+def chain(R_S0: np.ndarray) -> np.ndarray:
+    """Exact relative rotations R[k] = R_{C_k C_{k-1}} of orientations R_S0_C (n, 3, 3)."""
+    rel = np.full_like(R_S0, np.nan)
+    rel[1:] = np.einsum("nji,njk->nik", R_S0[1:], R_S0[:-1])
+    return rel
+
+
+def test_bridge_fills_gaps_exactly_from_exact_steps() -> None:
+    R_true = turning_sequence(40)
+    anchors = np.full_like(R_true, np.nan)
+    known = np.zeros(40, bool)
+    known[[0, 1, 2, 20, 21, 39]] = True
+    anchors[known] = R_true[known]
+    R, bridged = bridge_rotations(anchors, chain(R_true))
+    np.testing.assert_array_equal(bridged, ~known)
+    np.testing.assert_allclose(R, R_true, atol=1e-12)
+    np.testing.assert_array_equal(R[known], anchors[known])  # anchors untouched
+
+
+def test_bridge_spreads_drift_between_anchors_and_stops_at_broken_steps() -> None:
+    R_true = turning_sequence(30)
+    rel = chain(R_true)
+    # Every measured step is off by 2 mrad about x: the chain drifts 2 mrad a frame.
+    bias = Rotation.from_rotvec([2e-3, 0.0, 0.0]).as_matrix()
+    rel[1:] = bias @ rel[1:]
+    anchors = np.full_like(R_true, np.nan)
+    anchors[[0, 29]] = R_true[[0, 29]]
+    R, bridged = bridge_rotations(anchors, rel)
+    err = rotation_angle(np.einsum("nji,njk->nik", R, R_true))
+    one_sided = 2e-3 * np.minimum(np.arange(30), 29 - np.arange(30))  # the better single chain
+    assert bridged[1:29].all() and err.max() < 0.5 * 2e-3 * 29
+    assert np.all(err[1:29] <= one_sided[1:29] + 1e-9)
+    # A step that could not be measured cuts the chain: frames reachable from neither side stay NaN.
+    rel[10] = np.nan
+    anchors = np.full_like(R_true, np.nan)
+    anchors[0] = R_true[0]
+    R, bridged = bridge_rotations(anchors, rel)
+    assert bridged[1:10].all() and not bridged[10:].any() and np.isnan(R[10:]).all()
+
+
+def test_bridge_bad_shapes() -> None:
+    with pytest.raises(ArgumentError, match=r"two \(N, 3, 3\) arrays"):
+        bridge_rotations(np.zeros((3, 3, 3)), np.zeros((4, 3, 3)))
