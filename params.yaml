@@ -6,6 +6,7 @@ estimate:
   backend: orbslam3       # orbslam3 | colmap | replay
   lambda_R: 0.4           # weight of the rotation term in the projection cost
   scale: auto             # auto | calibration | kinematics
+  bridge_lost: true       # frames SLAM lost: camera rotation from frame-to-frame odometry, fitted on rotation
 evaluate:
   rpe_delta_frames: 1     # RPE step
   snapshots: 4            # instants of the 3-D shape figure
