@@ -23,8 +23,10 @@ def _metrics(e_t_slam: float, e_t_proj: float, tags: dict[str, object]) -> dict[
         "projected": {"e_t_percent": e_t_proj, "e_R": 0.1, "e_theta_z_rad": 0.04},
         "oracle_sim3": {"e_t_percent": 0.5, "e_R": 0.1, "e_theta_z_rad": 0.03},
         "frames_evaluated": 118,
+        "frames_evaluated_projected": 119,
         "frames_total": 120,
         "tracked_fraction": 0.99,
+        "covered_fraction": 1.0,
         "scale": 1.02,
         "scale_source": "calibration",
     }
@@ -150,6 +152,14 @@ def test_report_writes_every_file(trials_dir: Path, tmp_path: Path) -> None:
     assert html.count('<img src="data:image/png;base64,') == 12
     csv = pd.read_csv(out / "summary.csv")
     assert set(csv["trial"]) == {"a", "b", "c", "broken"}
+    ok = csv[csv["trial"] == "a"].iloc[0]
+    assert (ok["tracked_fraction"], ok["covered_fraction"], ok["frames_evaluated_projected"]) == (
+        0.99,
+        1.0,
+        119,
+    )
+    md = (out / "summary.md").read_text()
+    assert "| covered (SLAM + bridged) |" in md and "| 99.0 % | 100.0 % | 118 / 119 of 120 |" in md
     errors = pd.read_csv(out / "plots" / "errors.csv")
     a = errors[errors["trial"] == "a"]
     assert len(a) == 30

@@ -136,7 +136,9 @@ def summary_rows(results: Iterable[TrialResult]) -> list[dict[str, Any]]:
                     row[f"{short}_{part}"] = _num((cm.get(part) or {}).get(key))
                 row[f"{short}_oracle_sim3"] = _num((cm.get("oracle_sim3") or {}).get(key))
             row["tracked_fraction"] = _num(cm.get("tracked_fraction"))
+            row["covered_fraction"] = _num(cm.get("covered_fraction"))
             row["frames_evaluated"] = cm.get("frames_evaluated")
+            row["frames_evaluated_projected"] = cm.get("frames_evaluated_projected")
             row["frames_total"] = cm.get("frames_total")
             row["scale_source"] = cm.get("scale_source", "")
             rows.append(row)
@@ -220,7 +222,7 @@ def summary_table(rows: Sequence[dict[str, Any]]) -> tuple[list[str], list[list[
     header = ["trial", "camera", "status"]
     for _, _, label in METRIC_KEYS:
         header += [f"{label} SLAM", f"{label} projected"]
-    header += ["tracked", "frames", "scale from"]
+    header += ["tracked (SLAM)", "covered (SLAM + bridged)", "frames SLAM / projected", "scale from"]
     body = []
     for r in rows:
         if r["status"] != "ok" or not r.get("camera"):
@@ -233,9 +235,13 @@ def summary_table(rows: Sequence[dict[str, Any]]) -> tuple[list[str], list[list[
         for _, short, _ in METRIC_KEYS:
             line += [fmt_num(r[f"{short}_slam"]), fmt_num(r[f"{short}_projected"])]
         tf = r.get("tracked_fraction", math.nan)
+        cf = r.get("covered_fraction", math.nan)
+        n_proj = r.get("frames_evaluated_projected")
+        n_proj_text = "—" if n_proj is None else str(n_proj)
         line += [
             "—" if not np.isfinite(tf) else f"{100 * tf:.1f} %",
-            f"{r.get('frames_evaluated')}/{r.get('frames_total')}",
+            "—" if not np.isfinite(cf) else f"{100 * cf:.1f} %",
+            f"{r.get('frames_evaluated')} / {n_proj_text} of {r.get('frames_total')}",
             str(r.get("scale_source", "")),
         ]
         body.append(line)
