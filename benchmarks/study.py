@@ -169,6 +169,9 @@ def trial_records(
             rec["scale"] = _num(ecam.get("scale"))
             if "tracked_fraction" not in rec and ecam:
                 rec["tracked_fraction"] = _num(ecam.get("tracked_fraction"))
+            # SLAM-posed or bridged by rotation odometry (estimate stages before the bridge: posed only).
+            rec["covered_fraction"] = _num(ecam.get("covered_fraction", ecam.get("posed_fraction")))
+            rec["bridged_fraction"] = _num(ecam.get("bridged_fraction", 0.0)) if ecam else None
             rec["sync_offset_s"] = _num((ingest.get("sync") or {}).get("offset_s"))
             rec["warnings"] = list(est.get("warnings") or [])
             rec["estimate_s"] = _num((est.get("timings_s") or {}).get("total"))
@@ -202,6 +205,11 @@ def cell_table(
             "n_trials": len(per_trial),
             "n_failed": sum(1 for r in members if r["status"] != "ok"),
             "tracked_95": (sum(per_trial.values()) / len(per_trial)) if per_trial else None,
+            "covered_95": (
+                sum(covered.values()) / len(covered)
+                if (covered := tracked_per_trial(members, "covered_fraction"))
+                else None
+            ),
         }
         for short in ("e_t", "e_R", "e_tz"):
             for part in ("slam", "projected"):
@@ -321,6 +329,7 @@ def run_study(
         "n_trials": len(plans),
         "n_failed": len({r["trial"] for r in records if r["status"] != "ok"}),
         "tracked_95_all": _tracked_all(records),
+        "covered_95_all": _tracked_all(records, "covered_fraction"),
         "cells": cell_table(rows, records, paper),
         "cells_tracked_95": tracked_cells(records, paper),
         "trials": records,
@@ -329,18 +338,18 @@ def run_study(
     }
 
 
-def tracked_per_trial(records: list[dict[str, Any]]) -> dict[str, bool]:
-    """Trial -> whether it was evaluated and every camera tracked >= TRACKED_OK of its frames."""
+def tracked_per_trial(records: list[dict[str, Any]], key: str = "tracked_fraction") -> dict[str, bool]:
+    """Trial -> whether it was evaluated and every camera's ``key`` fraction is >= TRACKED_OK."""
     per: dict[str, bool] = {}
     for r in records:
-        tf = r.get("tracked_fraction")
+        tf = r.get(key)
         good = r["status"] == "ok" and tf is not None and tf >= TRACKED_OK
         per[r["trial"]] = per.get(r["trial"], True) and good
     return per
 
 
-def _tracked_all(records: list[dict[str, Any]]) -> float | None:
-    per = tracked_per_trial(records)
+def _tracked_all(records: list[dict[str, Any]], key: str = "tracked_fraction") -> float | None:
+    per = tracked_per_trial(records, key)
     return sum(per.values()) / len(per) if per else None
 
 
@@ -355,7 +364,8 @@ def markdown(doc: dict[str, Any]) -> str:
     """The cells (Tables II/III style, with the paper's means) and the per-trial rows as Markdown."""
     out = [
         f"{doc['study']}, {doc['backend']}: {doc['n_trials']} trials, {doc['n_failed']} failed, "
-        f"tracked >= 95 % in {_pct(doc['tracked_95_all'])} of the trials",
+        f"tracked by SLAM >= 95 % in {_pct(doc['tracked_95_all'])} of the trials, covered (SLAM + "
+        f"rotation-odometry bridge) >= 95 % in {_pct(doc.get('covered_95_all'))}",
         "",
         *_cells_markdown(doc["cells"]),
     ]
@@ -369,15 +379,16 @@ def markdown(doc: dict[str, Any]) -> str:
 
 def _cells_markdown(cells: list[dict[str, Any]]) -> list[str]:
     out = [
-        "| trajectory | L0 [m] | ok/n | tracked >= 95 % | e_t SLAM [%] | e_t projected [%] "
+        "| trajectory | L0 [m] | ok/n | tracked >= 95 % | covered >= 95 % | e_t SLAM [%] | e_t projected [%] "
         "| paper SLAM / projected | e_R projected | e_θz projected [rad] | paper e_R / e_θz projected |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in cells:
         paper = c.get("paper") or {}
         out.append(
             f"| {c['trajectory']} | {c['length']:.2f} | {c['n_trials'] - c['n_failed']}/{c['n_trials']} "
-            f"| {_pct(c['tracked_95'])} | {_stat(c.get('e_t_slam'))} | {_stat(c.get('e_t_projected'))} "
+            f"| {_pct(c['tracked_95'])} | {_pct(c.get('covered_95'))} "
+            f"| {_stat(c.get('e_t_slam'))} | {_stat(c.get('e_t_projected'))} "
             f"| {paper.get('e_t_slam', '—')} / {paper.get('e_t_projected', '—')} "
             f"| {_stat(c.get('e_R_projected'))} | {_stat(c.get('e_tz_projected'))} "
             f"| {paper.get('e_R_projected', '—')} / {paper.get('e_tz_projected', '—')} |"
@@ -388,8 +399,9 @@ def _cells_markdown(cells: list[dict[str, Any]]) -> list[str]:
 def _trials_markdown(doc: dict[str, Any]) -> list[str]:
     out = [
         "| trial | camera | status | e_t SLAM [%] | e_t proj. [%] | e_R SLAM / proj. "
-        "| e_θz SLAM / proj. [rad] | tracked | scale [m/unit] | scale from | est. [s] | reason / warnings |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| e_θz SLAM / proj. [rad] | tracked | bridged | scale [m/unit] | scale from | est. [s] "
+        "| reason / warnings |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in doc["trials"]:
 
@@ -400,7 +412,8 @@ def _trials_markdown(doc: dict[str, Any]) -> list[str]:
         out.append(
             f"| {r['trial']} | {r['camera'] or '—'} | {r['status']} | {f('e_t_slam')} | {f('e_t_projected')} "
             f"| {f('e_R_slam')} / {f('e_R_projected')} | {f('e_tz_slam')} / {f('e_tz_projected')} "
-            f"| {_pct(r.get('tracked_fraction'))} | {f('scale')} | {r.get('scale_source') or '—'} "
+            f"| {_pct(r.get('tracked_fraction'))} | {_pct(r.get('bridged_fraction'))} | {f('scale')} "
+            f"| {r.get('scale_source') or '—'} "
             f"| {f('estimate_s')} | {note.replace('|', '/')[:160]} |"
         )
     return out
