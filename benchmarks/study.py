@@ -230,7 +230,7 @@ def cell_table(
             n = len({m["trial"] for m in records if _cell_key(m) == key})
             cells.append(
                 {"trajectory": key[0], "length": key[1], "n_rows": 0, "n_trials": n, "n_failed": n}
-                | {"tracked_95": 0.0}
+                | {"tracked_95": 0.0, "covered_95": 0.0}
             )
     return sorted(cells, key=lambda c: (c["trajectory"], c["length"]))
 

@@ -67,7 +67,14 @@ def fake_study(tmp_path: Path) -> tuple[list[Any], Path, Path, Path]:
             _write(trials / p.name, _metrics(tags, e_t, tracked))
             est = {"_file": "estimate.json", "status": "ok", "warnings": ["w1"], "timings_s": {"total": 9.5}}
             est["cameras"] = {
-                "tip": {"scale": 0.5, "scale_source": "calibration", "tracked_fraction": tracked}
+                "tip": {
+                    "scale": 0.5,
+                    "scale_source": "calibration",
+                    "tracked_fraction": tracked,
+                    # the bridge covers what SLAM lost, except on the half-tracked trial
+                    "covered_fraction": 0.8 if tracked == 0.5 else 1.0,
+                    "bridged_fraction": (0.3 if tracked == 0.5 else 1.0 - tracked),
+                }
             }
             _write(processed / p.name, est)
         else:
@@ -129,11 +136,14 @@ def test_cells_known_answers(fake_study: tuple[list[Any], Path, Path, Path]) -> 
     assert math.isclose(c["e_R_projected"]["mean"], 0.02)
     assert math.isclose(c["e_tz_slam"]["max"], 0.007)
     assert c["tracked_95"] == 0.5  # poses 0 and 1 of 4 (pose 2 tracked 50 %, pose 3 failed)
+    assert c["covered_95"] == 0.5  # pose 2 covered 80 %, pose 3 failed
     assert c["paper"]["e_t_projected"] == 0.4 and c["paper"]["e_t_slam"] == 9
     c30 = cells[("traj1", 0.30)]
     assert c30["e_t_projected"] == {"mean": 10.0, "std": 0.0, "min": 10.0, "max": 10.0}
     assert c30["tracked_95"] == 1.0
     assert study._tracked_all(records) == 3 / 5
+    assert study._tracked_all(records, "covered_fraction") == 3 / 5
+    assert {r["trial"]: r["bridged_fraction"] for r in records}["sim_traj1_L015_p2"] == 0.3
 
 
 def test_cell_of_only_failed_trials_is_listed(fake_study: tuple[list[Any], Path, Path, Path]) -> None:
@@ -142,7 +152,15 @@ def test_cell_of_only_failed_trials_is_listed(fake_study: tuple[list[Any], Path,
     records, rows = study.trial_records(only_failed, interim, processed, trials)
     cells = study.cell_table(rows, records, study.PAPER_SIM)
     assert cells == [
-        {"trajectory": "traj1", "length": 0.15, "n_rows": 0, "n_trials": 1, "n_failed": 1, "tracked_95": 0.0}
+        {
+            "trajectory": "traj1",
+            "length": 0.15,
+            "n_rows": 0,
+            "n_trials": 1,
+            "n_failed": 1,
+            "tracked_95": 0.0,
+            "covered_95": 0.0,
+        }
     ]
 
 
@@ -158,5 +176,5 @@ def test_tracked_cells_and_markdown(fake_study: tuple[list[Any], Path, Path, Pat
     text = study.markdown(
         doc | {"cells": study.cell_table(rows, records, study.PAPER_SIM), "trials": records}
     )
-    assert "| traj1 | 0.15 | 3/4 | 50 % | 6 ± 1 (5, 7) | 2 ± 1 (1, 3) | 9 / 0.4 |" in text
+    assert "| traj1 | 0.15 | 3/4 | 50 % | 50 % | 6 ± 1 (5, 7) | 2 ± 1 (1, 3) | 9 / 0.4 |" in text
     assert "Only the trials tracked >= 95 %:" in text
