@@ -221,6 +221,7 @@ def _run_backend(
                 return payload
             failures.append(f"no result after {timeout_s:.0f} s")
         except EOFError:  # the child ended without sending: the native library killed it
+            child.join(10.0)  # the pipe closes before the process is reaped: wait for its exit code
             failures.append(f"crashed (exit code {child.exitcode})")
         finally:
             receive.close()
