@@ -322,7 +322,7 @@ def _slam_size(width: int, height: int, max_width: int) -> tuple[int, int] | Non
 
 # Rotation odometry's check of SLAM's tracked frames (see _bridge).
 _ANCHOR_TOL_RAD = 0.05
-_ANCHOR_DRIFT_RAD = 0.002
+_ANCHOR_DRIFT_RAD = 0.0015
 
 
 def _rotation_pose(R: FloatArray, keep: NDArray[np.bool_]) -> FloatArray:
@@ -347,8 +347,8 @@ def _bridge(
     """Orientations of the trajectory frames SLAM did not track, by rotation-only visual odometry.
 
     Anchors are the trajectory frames SLAM tracked (state ``ok``) whose rotation agrees with the
-    odometry chained from the previous anchor (within ``_ANCHOR_TOL_RAD`` plus
-    ``_ANCHOR_DRIFT_RAD`` a frame: a wrong relocalisation is typically a radian off), and the
+    odometry chained from the straight start (within ``_ANCHOR_TOL_RAD`` plus ``_ANCHOR_DRIFT_RAD``
+    a frame of chain, for its drift: a wrong relocalisation is typically a radian off), and the
     straight-robot pose at t0 (DESIGN.md section 4). Everything else from t0 on is bridged,
     including ORB-SLAM3's RECENTLY_LOST motion-model guesses, which the measured rotation beats.
     Frame pairs are measured from t0 on only. Returns ``(R_S0_C, bridged, rejected, info)``:
@@ -379,7 +379,10 @@ def _bridge(
     anchor_ok = np.zeros(n, dtype=bool)
     rejected = np.zeros(n, dtype=bool)
     anchors = np.full((n, 3, 3), np.nan)
-    # Walk the trajectory with the odometry's prediction from the last anchor (t0: straight).
+    # Walk the trajectory with the odometry chained from the straight start. The chain is not
+    # reset at accepted frames: one accepted frame that is a little off (a relocalisation settling)
+    # would otherwise make every later, correct frame disagree with the prediction. It is re-based
+    # only where a frame pair could not be measured (the next tracked frame is then taken as is).
     R_pred: FloatArray | None = T_S0[t0, :3, :3] if candidate[t0] else T_S0_C0[:3, :3]
     since = 0
     for k in range(t0, n):
@@ -388,14 +391,13 @@ def _bridge(
             since += 1
         if not candidate[k]:
             continue
-        if R_pred is not None and rotation_angle(R_pred.T @ T_S0[k, :3, :3]) > (
-            _ANCHOR_TOL_RAD + _ANCHOR_DRIFT_RAD * since
-        ):
+        if R_pred is None:
+            R_pred, since = T_S0[k, :3, :3], 0  # no odometry to check against: re-base here
+        elif rotation_angle(R_pred.T @ T_S0[k, :3, :3]) > _ANCHOR_TOL_RAD + _ANCHOR_DRIFT_RAD * since:
             rejected[k] = True
             continue
         anchor_ok[k] = True
         anchors[k] = T_S0[k, :3, :3]
-        R_pred, since = anchors[k], 0
     if not anchor_ok[t0]:
         anchors[t0] = T_S0_C0[:3, :3]
     R, filled = bridge_rotations(anchors, relative)
