@@ -320,9 +320,12 @@ def _slam_size(width: int, height: int, max_width: int) -> tuple[int, int] | Non
     return w, h - h % 2
 
 
-# Rotation odometry's check of SLAM's tracked frames (see _bridge).
-_ANCHOR_TOL_RAD = 0.05
-_ANCHOR_DRIFT_RAD = 0.0015
+# Rotation odometry's check of SLAM's tracked frames (see _bridge). Loose on purpose: the
+# odometry's pure-rotation model absorbs the camera's translation, which biases it by up to ~5 mrad
+# a frame on a 1 m robot (a chain 0.25 rad off after 60 frames on paper-sim traj1), while the SLAM
+# failures this catches (relocalisations into a wrong pose) are a radian or more off.
+_ANCHOR_TOL_RAD = 0.3
+_ANCHOR_DRIFT_RAD = 0.005
 
 
 def _rotation_pose(R: FloatArray, keep: NDArray[np.bool_]) -> FloatArray:
@@ -333,33 +336,14 @@ def _rotation_pose(R: FloatArray, keep: NDArray[np.bool_]) -> FloatArray:
     return T
 
 
-def _bridge(
-    video: Path,
-    size: tuple[int, int] | None,
-    intr: Any,
-    T_S0: FloatArray,
-    state: NDArray[np.str_],
-    posed: NDArray[np.bool_],
-    t0: int,
-    T_S0_C0: FloatArray,
-    params: EstimateParams,
-) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
-    """Orientations of the trajectory frames SLAM did not track, by rotation-only visual odometry.
-
-    Anchors are the trajectory frames SLAM tracked (state ``ok``) whose rotation agrees with the
-    odometry chained from the straight start (within ``_ANCHOR_TOL_RAD`` plus ``_ANCHOR_DRIFT_RAD``
-    a frame of chain, for its drift: a wrong relocalisation is typically a radian off), and the
-    straight-robot pose at t0 (DESIGN.md section 4). Everything else from t0 on is bridged,
-    including ORB-SLAM3's RECENTLY_LOST motion-model guesses, which the measured rotation beats.
-    Frame pairs are measured from t0 on only. Returns ``(R_S0_C, bridged, rejected, info)``:
-    ``rejected`` marks tracked frames dropped as anchors (their SLAM pose is not used).
-    """
+def _odometry(
+    video: Path, size: tuple[int, int] | None, intr: Any, n: int, t0: int, params: EstimateParams
+) -> tuple[FloatArray, dict[str, Any]]:
+    """Rotation-only odometry over the trajectory: (N, 3, 3) ``R_{C_k C_{k-1}}`` (NaN up to t0)."""
     import itertools
 
-    from softpipe.geometry import rotation_angle
-    from softpipe.slam.rotation import bridge_rotations, relative_rotations
+    from softpipe.slam.rotation import relative_rotations
 
-    n = len(posed)
     images = (img for _, img in itertools.islice(_frames(video, size), t0, None))
     rel = relative_rotations(
         images,
@@ -373,7 +357,62 @@ def _bridge(
         raise SlamError(f"{video}: decoded {len(rel.R) + t0} frames for rotation odometry, the index has {n}")
     relative = np.full((n, 3, 3), np.nan)
     relative[t0 + 1 :] = rel.R[1:]
-    step_ok = np.isfinite(relative).all(axis=(1, 2))
+    measured = rel.measured[1:]
+    info = {
+        "pairs": len(measured),
+        "pairs_measured": int(measured.sum()),
+        "median_inliers": float(np.median(rel.inliers[1:][measured])) if measured.any() else 0.0,
+        "median_residual_rad": float(np.nanmedian(rel.residual_rad[1:])) if measured.any() else None,
+    }
+    return relative, info
+
+
+def _late_tie_pose(robot: Any, ci: int, relative: FloatArray, t0: int, tie: int) -> FloatArray | None:
+    """T_S0_C at ``tie`` > t0 from the odometry chained from the straight start, or None.
+
+    Only for a camera on the first segment, whose pose follows from its own rotation (a rotation-only
+    fit of that segment); the robot may already be bending when SLAM first tracks.
+    """
+    from softpipe.kinematics import Robot
+    from softpipe.projection import project
+    from softpipe.slam import align
+
+    if robot.cameras[ci].segment != 0 or not np.isfinite(relative[t0 + 1 : tie + 1]).all():
+        return None
+    R = align.initial_camera_pose(robot, ci)[:3, :3]
+    for k in range(t0 + 1, tie + 1):
+        R = R @ relative[k].T
+    sub = Robot(segments=(robot.segments[0],), cameras=(robot.cameras[ci],))
+    T = np.full((1, 1, 4, 4), np.nan)
+    T[0, 0, :3, :3] = R
+    T[0, 0, 3] = [0.0, 0.0, 0.0, 1.0]
+    pose = project(T, sub).T_S0_C_projected[0, 0]
+    return pose if np.isfinite(pose).all() else None
+
+
+def _bridge(
+    relative: FloatArray,
+    T_S0: FloatArray,
+    state: NDArray[np.str_],
+    posed: NDArray[np.bool_],
+    t0: int,
+    T_S0_C0: FloatArray,
+) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
+    """Orientations of the trajectory frames SLAM did not track, by rotation-only visual odometry.
+
+    Anchors are the trajectory frames SLAM tracked (state ``ok``) whose rotation agrees with the
+    odometry chained from the straight start (within ``_ANCHOR_TOL_RAD`` plus ``_ANCHOR_DRIFT_RAD``
+    a frame of chain, for its drift and bias: a wrong relocalisation is a radian or more off), and the
+    straight-robot pose at t0 (DESIGN.md section 4). Everything else from t0 on is bridged,
+    including ORB-SLAM3's RECENTLY_LOST motion-model guesses, which the measured rotation beats.
+    Frame pairs are measured from t0 on only. Returns ``(R_S0_C, bridged, rejected, info)``:
+    ``rejected`` marks tracked frames dropped as anchors (their SLAM pose is not used).
+    """
+    from softpipe.geometry import rotation_angle
+    from softpipe.slam.rotation import bridge_rotations
+
+    n = len(posed)
+    step_ok: NDArray[np.bool_] = np.all(np.isfinite(relative), axis=(1, 2))
     candidate = posed & (state == "ok")
     candidate[:t0] = False
     anchor_ok = np.zeros(n, dtype=bool)
@@ -403,15 +442,7 @@ def _bridge(
     R, filled = bridge_rotations(anchors, relative)
     filled &= ~anchor_ok
     filled[:t0] = False
-    measured = rel.measured[1:]
-    info = {
-        "pairs": len(measured),
-        "pairs_measured": int(measured.sum()),
-        "median_inliers": float(np.median(rel.inliers[1:][measured])) if measured.any() else 0.0,
-        "median_residual_rad": float(np.nanmedian(rel.residual_rad[1:])) if measured.any() else None,
-        "frames_bridged": int(filled.sum()),
-        "tracked_frames_rejected": int(rejected.sum()),
-    }
+    info = {"frames_bridged": int(filled.sum()), "tracked_frames_rejected": int(rejected.sum())}
     return R, filled, rejected, info
 
 
@@ -553,23 +584,37 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                     "with the PCC model); treat this camera's translation as unreliable"
                 )
         T_S0_C0 = align.initial_camera_pose(robot, ci)
-        T_S0 = align.slam_to_s0(T_slam, T_S0_C0, scale, tie)
+        bridge = params.bridge_lost and not (track.state[t0:] == "ok").all()
+        relative: FloatArray | None = None
+        vo_info: dict[str, Any] = {}
+        T_tie = T_S0_C0
+        if bridge:
+            t_vo = time.perf_counter()
+            relative, vo_info = _odometry(files.video, size, intr, len(track), t0, params)
+            timings[f"bridge_{cam.name}_s"] = time.perf_counter() - t_vo
+            late = _late_tie_pose(robot, ci, relative, t0, tie) if tie != t0 else None
+            if late is not None:
+                T_tie = late
+                warnings.append(
+                    f"camera {cam.name}: S0 tied at frame {tie} to the pose the rotation odometry gives "
+                    "there (chained from the straight start at t0)"
+                )
+        T_S0 = align.slam_to_s0(T_slam, T_tie, scale, tie)
         T_meas = T_S0
         bridged = np.zeros(len(track), dtype=bool)
         R_bridged = np.full((len(track), 3, 3), np.nan)
-        vo_info: dict[str, Any] = {}
-        if params.bridge_lost and not (track.state[t0:] == "ok").all():
+        if bridge:
+            assert relative is not None
             t_vo = time.perf_counter()
-            R_bridged, bridged, rejected, vo_info = _bridge(
-                files.video, size, intr, T_S0, track.state, posed, t0, T_S0_C0, params
-            )
+            R_bridged, bridged, rejected, more = _bridge(relative, T_S0, track.state, posed, t0, T_S0_C0)
+            vo_info.update(more)
             T_meas = T_S0.copy()
             T_meas[rejected] = np.nan
             T_meas[bridged] = np.eye(4)
             T_meas[bridged, :3, :3] = R_bridged[bridged]
             T_meas[bridged, :3, 3] = np.nan  # rotation only: the projection drops the translation residual
-            vo_info["time_s"] = round(time.perf_counter() - t_vo, 3)
-            timings[f"bridge_{cam.name}_s"] = time.perf_counter() - t_vo
+            timings[f"bridge_{cam.name}_s"] += time.perf_counter() - t_vo
+            vo_info["time_s"] = round(timings[f"bridge_{cam.name}_s"], 3)
         s0_poses[cam.name] = (fdf["frame"].to_numpy(), fdf["t_ns"].to_numpy(), T_meas)
         traj = slice(t0, None)
         cam_info[cam.name] = {
