@@ -5,15 +5,19 @@ the raw trial folder, whose ``trial.yaml`` gives the robot, the cameras and thei
 the chosen SLAM backend on every camera's video, ties each SLAM frame to S0 at the start of the
 trajectory t0 (the robot is straight there, so T_S0_C(t0) follows from the kinematics and the
 mount, eq. 3), fixes the monocular scale (from the calibration move's baseline when trial.yaml
-gives one, else from the kinematics), projects the poses onto the PCC model segment by segment,
-and writes, atomically (a temporary folder renamed at the end):
+gives one, else from the kinematics), bridges the trajectory frames SLAM did not track with
+rotation-only visual odometry (``bridge_lost``; ``softpipe.slam.rotation``: the camera's
+orientation there, anchored on SLAM's odometry-consistent frames and the straight start),
+projects the poses onto the PCC model segment by segment (bridged frames on their rotation
+alone), and writes, atomically (a temporary folder renamed at the end):
 
-- ``slam.parquet``: per camera and frame, state, tracked points, pose in the SLAM frame and in S0;
+- ``slam.parquet``: per camera and frame, state, tracked points, pose in the SLAM frame and in S0,
+  and the bridged orientation where SLAM gave none;
 - ``shape.parquet``: per trajectory frame and segment, q = (Δx, Δy, δL), cost, convergence and
   the projected camera pose;
 - ``backbone.parquet``: backbone points of the estimated shape, in S0;
-- ``estimate.json``: backend, versions, runs, tracked fractions, maps, scale and its source,
-  timings, warnings.
+- ``estimate.json``: backend, versions, runs, tracked / bridged / covered fractions, the
+  odometry's figures, maps, scale and its source, timings, warnings.
 
 Ground truth is never read here.
 """
