@@ -276,8 +276,13 @@ def run_study(
     seed: int = 0,
     reuse_raw: Path | None = None,
     report: bool = True,
+    estimate_overrides: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Simulate the selected trials (missing ones only), run ingest/estimate/evaluate/report, summarise."""
+    """Simulate the selected trials (missing ones only), run ingest/estimate/evaluate/report, summarise.
+
+    ``estimate_overrides``: extra keys of the ``estimate`` params group (nested dicts merged), e.g.
+    ``{"orbslam3": {"pace_fps": 0}}``.
+    """
     if backend not in BACKENDS:
         raise ConfigError(f"--backend: found {backend!r}; expected one of {list(BACKENDS)}")
     plans = select_plans(study, seed, only)
@@ -286,7 +291,13 @@ def run_study(
     processed, trials, report_dir = bdir / "processed", bdir / "trials", bdir / "report"
     bdir.mkdir(parents=True, exist_ok=True)
     params_path = bdir / "params.yaml"
-    params_path.write_text(yaml.safe_dump({"estimate": {"backend": backend}}), encoding="utf-8")
+    estimate: dict[str, Any] = {"backend": backend}
+    for key, value in (estimate_overrides or {}).items():
+        if isinstance(value, dict) and isinstance(estimate.get(key), dict):
+            estimate[key] = {**estimate[key], **value}
+        else:
+            estimate[key] = value
+    params_path.write_text(yaml.safe_dump({"estimate": estimate}), encoding="utf-8")
     timings: dict[str, Any] = {}
 
     todo = [p for p in plans if not (raw / p.name / "trial.yaml").is_file()]
@@ -423,6 +434,21 @@ def _pct(v: float | None) -> str:
     return "—" if v is None else f"{100 * v:.0f} %"
 
 
+def parse_sets(items: list[str]) -> dict[str, Any]:
+    """``["orbslam3.pace_fps=0", "lambda_R=0.5"]`` -> nested dict of estimate params (YAML values)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set: found {item!r}; expected KEY=VALUE, e.g. orbslam3.pace_fps=0")
+        node = out
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = yaml.safe_load(text)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--study", required=True, choices=STUDIES)
@@ -431,6 +457,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default=None, help="regular expression searched in the trial names")
     ap.add_argument("--jobs", type=int, default=1, help="simulation worker processes")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an estimate parameter for this study, e.g. orbslam3.pace_fps=0 (repeatable)",
+    )
     ap.add_argument("--reuse-raw", type=Path, default=None, help="another study folder's raw/ to link from")
     ap.add_argument("--no-report", action="store_true", help="skip the report stage")
     ap.add_argument("--markdown", type=Path, default=None, help="also write the tables as Markdown here")
@@ -442,7 +475,17 @@ def main(argv: list[str] | None = None) -> int:
         doc = json.loads(a.from_json.read_text(encoding="utf-8"))
     else:
         try:
-            doc = run_study(a.study, a.backend, a.out, a.only, a.jobs, a.seed, a.reuse_raw, not a.no_report)
+            doc = run_study(
+                a.study,
+                a.backend,
+                a.out,
+                a.only,
+                a.jobs,
+                a.seed,
+                a.reuse_raw,
+                not a.no_report,
+                estimate_overrides=parse_sets(a.set),
+            )
         except SoftpipeError as err:  # bad arguments or a stage error outside the batch runner
             print(f"study.py: error: {err}", file=sys.stderr)
             return 2
