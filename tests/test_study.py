@@ -178,3 +178,13 @@ def test_tracked_cells_and_markdown(fake_study: tuple[list[Any], Path, Path, Pat
     )
     assert "| traj1 | 0.15 | 3/4 | 50 % | 50 % | 6 ± 1 (5, 7) | 2 ± 1 (1, 3) | 9 / 0.4 |" in text
     assert "Only the trials tracked >= 95 %:" in text
+
+
+def test_parse_sets_nests_dotted_keys_and_reads_yaml_values() -> None:
+    assert study.parse_sets(["orbslam3.pace_fps=0", "lambda_R=0.5", "bridge_lost=false"]) == {
+        "orbslam3": {"pace_fps": 0},
+        "lambda_R": 0.5,
+        "bridge_lost": False,
+    }
+    with pytest.raises(ConfigError, match=r"--set: found 'pace_fps'; expected KEY=VALUE"):
+        study.parse_sets(["pace_fps"])
