@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
 import sys
 import tempfile
@@ -30,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 from softpipe.params import parse_params
-from softpipe.sim.camera import PinholeCamera
 from softpipe.sim.presets import TrialPlan, study_plans
 from softpipe.stages.estimate import EstimateParams, run_estimate
 from softpipe.stages.ingest import IngestParams, run_ingest
@@ -42,10 +40,7 @@ TARGETS = {"640x480": 30.0, "960x540": 15.0}
 
 def _plan(width: int, height: int, frames: int | None) -> TrialPlan:
     plan = next(p for p in study_plans("paper-sim", 0) if p.name == TRIAL)
-    cam = plan.camera
-    if (cam.width, cam.height) != (width, height):
-        hfov = 2 * math.degrees(math.atan((cam.width / 2.0) / cam.fx))
-        cam = PinholeCamera.from_fov(width, height, hfov, cam.dist)
+    cam = plan.camera.resized(width, height)
     motion = plan.motion
     if frames is not None:
         calib = max(2 * frames // 3, 2)

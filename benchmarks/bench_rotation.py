@@ -24,7 +24,6 @@ import numpy as np
 import pandas as pd
 
 from softpipe.geometry import matrix_from_quat_wxyz, rotation_angle
-from softpipe.sim.camera import PinholeCamera
 from softpipe.sim.presets import study_plans
 from softpipe.slam.rotation import relative_rotations
 from softpipe.sources.intrinsics import read_intrinsics
@@ -34,10 +33,7 @@ from softpipe.stages.simulate import write_trial
 
 def run(trial: str, width: int, height: int, repeat: int, work: Path) -> dict[str, object]:
     plan = next(p for p in study_plans("paper-sim", 0) if p.name == trial)
-    cam = plan.camera
-    if (cam.width, cam.height) != (width, height):
-        hfov = 2 * math.degrees(math.atan((cam.width / 2.0) / cam.fx))
-        cam = PinholeCamera.from_fov(width, height, hfov, cam.dist)
+    cam = plan.camera.resized(width, height)
     plan = dataclasses.replace(plan, name=f"{trial}_{width}x{height}", camera=cam)
     raw = write_trial(plan, work)
     t0 = plan.motion.calib_frames

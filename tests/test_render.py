@@ -233,3 +233,12 @@ def test_missing_scikit_image_names_the_extra(monkeypatch: pytest.MonkeyPatch) -
     monkeypatch.setitem(sys.modules, "skimage.data", None)
     with pytest.raises(SimulationError, match=r"scikit-image is not installed; expected the 'sim' extra"):
         scenes._photo.__wrapped__("astronaut")
+
+
+def test_resized_camera_keeps_the_field_of_view() -> None:
+    cam = PinholeCamera.from_fov(640, 480, 61.9, DIST)
+    big = cam.resized(960, 540)
+    assert (big.width, big.height, big.dist) == (960, 540, cam.dist)
+    # tan(hfov / 2) = (w / 2) / f is the same at both sizes.
+    assert (big.width / 2) / big.fx == pytest.approx((cam.width / 2) / cam.fx, rel=1e-12)
+    assert cam.resized(640, 480) is cam

@@ -83,6 +83,13 @@ class PinholeCamera:
         f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
         return cls(width, height, f, f, (width - 1) / 2.0, (height - 1) / 2.0, dist)
 
+    def resized(self, width: int, height: int) -> PinholeCamera:
+        """The same horizontal field of view and distortion at another image size (centred, square)."""
+        if (width, height) == (self.width, self.height):
+            return self
+        hfov = 2.0 * math.degrees(math.atan((self.width / 2.0) / self.fx))
+        return PinholeCamera.from_fov(width, height, hfov, self.dist)
+
     @classmethod
     def pi_camera_v2(cls, width: int = 1920, height: int = 1080) -> PinholeCamera:
         """Raspberry Pi camera module v2 (Sony IMX219, 3.04 mm lens) recording 16:9 video.
