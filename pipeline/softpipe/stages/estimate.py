@@ -332,12 +332,23 @@ _ANCHOR_TOL_RAD = 0.3
 _ANCHOR_DRIFT_RAD = 0.005
 
 
-def _rotation_pose(R: FloatArray, keep: NDArray[np.bool_]) -> FloatArray:
-    """(N, 4, 4) poses with rotation ``R`` and zero translation where ``keep``, NaN elsewhere."""
+def _rotation_only(R: FloatArray) -> FloatArray:
+    """(N, 4, 4) rotation-only measurements (softpipe.projection): rotation ``R`` (N, 3, 3), NaN
+    translation, last row (0, 0, 0, 1)."""
     T = np.full((R.shape[0], 4, 4), np.nan)
-    T[keep] = np.eye(4)
-    T[keep, :3, :3] = R[keep]
+    T[:, :3, :3] = R
+    T[:, 3] = [0.0, 0.0, 0.0, 1.0]
     return T
+
+
+def _bridged_quaternions(R: FloatArray, bridged: NDArray[np.bool_]) -> dict[str, FloatArray]:
+    """slam.parquet's ``bridged_q*`` columns: (w, x, y, z) of ``R`` where bridged, NaN elsewhere."""
+    from softpipe.geometry import quat_wxyz_from_matrix
+
+    q = np.full((R.shape[0], 4), np.nan)
+    if bridged.any():
+        q[bridged] = quat_wxyz_from_matrix(R[bridged])
+    return {f"bridged_{name}": q[:, j] for j, name in enumerate(("qw", "qx", "qy", "qz"))}
 
 
 def _odometry(
@@ -387,10 +398,7 @@ def _late_tie_pose(robot: Any, ci: int, relative: FloatArray, t0: int, tie: int)
     for k in range(t0 + 1, tie + 1):
         R = R @ relative[k].T
     sub = Robot(segments=(robot.segments[0],), cameras=(robot.cameras[ci],))
-    T = np.full((1, 1, 4, 4), np.nan)
-    T[0, 0, :3, :3] = R
-    T[0, 0, 3] = [0.0, 0.0, 0.0, 1.0]
-    pose = project(T, sub).T_S0_C_projected[0, 0]
+    pose = project(_rotation_only(R[None])[:, None], sub).T_S0_C_projected[0, 0]
     return pose if np.isfinite(pose).all() else None
 
 
@@ -614,9 +622,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             vo_info.update(more)
             T_meas = T_S0.copy()
             T_meas[rejected] = np.nan
-            T_meas[bridged] = np.eye(4)
-            T_meas[bridged, :3, :3] = R_bridged[bridged]
-            T_meas[bridged, :3, 3] = np.nan  # rotation only: the projection drops the translation residual
+            T_meas[bridged] = _rotation_only(R_bridged[bridged])  # the projection fits these on rotation
             timings[f"bridge_{cam.name}_s"] += time.perf_counter() - t_vo
             vo_info["time_s"] = round(timings[f"bridge_{cam.name}_s"], 3)
         s0_poses[cam.name] = (fdf["frame"].to_numpy(), fdf["t_ns"].to_numpy(), T_meas)
@@ -656,11 +662,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                     **_pose_frame("slam_", track.T_slam_C),
                     **_pose_frame("s0_", T_S0),
                     "bridged": bridged,
-                    **{
-                        f"bridged_{k}": v
-                        for k, v in _pose_frame("", _rotation_pose(R_bridged, bridged)).items()
-                        if k.startswith("q")
-                    },
+                    **_bridged_quaternions(R_bridged, bridged),
                 }
             )
         )
