@@ -96,6 +96,9 @@ _STATE = {
     "RECENTLY_LOST": "recently_lost",
     "LOST": "lost",
 }
+# The initialisation's reference frame is posed from the keyframe export only when every shared
+# keyframe's orientation agrees with the tracker's to this, once the two frames are aligned.
+_KF_ROTATION_TOL_RAD = 0.05
 _NEW_MAP = re.compile(r"Creation of new map with id: *(\d+)")
 _CHANGE_MAP = re.compile(r"Change to map with id: *(\d+)")
 _RESET = re.compile(r"Reseting active map|System Reseting")
@@ -624,11 +627,28 @@ class OrbSlam3Backend:
         common = present & in_map[pos] & np.isfinite(T[pos]).all(axis=(1, 2))
         if common.sum() < 3:
             return None
+        from softpipe.geometry import rotation_angle
+        from softpipe.slam.rotation import kabsch_rotation
+
         src, dst = T_kf[common, :3, 3], T[pos[common], :3, 3]
-        s, R, t = _umeyama(src, dst)
-        resid = np.linalg.norm((s * (R @ src.T)).T + t - dst, axis=1)
-        spread = float(np.linalg.norm(dst - dst.mean(axis=0), axis=1).max())
-        if not (spread > 0 and float(np.sqrt(np.mean(resid**2))) < 0.05 * spread):
+        # The rotation between the two frames from the keyframes' orientations, not from their
+        # positions: the calibration move's keyframes lie nearly on a line, which leaves a
+        # position-only fit free to turn about it (a reference frame 11 degrees off was seen).
+        # Columns of R_kf_i map onto columns of R_trk_i: R_trk_i = R R_kf_i.
+        R_kf, R_trk = T_kf[common, :3, :3], T[pos[common], :3, :3]
+        R = kabsch_rotation(np.swapaxes(R_kf, 1, 2).reshape(-1, 3), np.swapaxes(R_trk, 1, 2).reshape(-1, 3))
+        if rotation_angle(np.einsum("ij,njk,nlk->nil", R, R_kf, R_trk)).max() > _KF_ROTATION_TOL_RAD:
+            return None
+        src_r = src @ R.T
+        dc, sc = dst - dst.mean(axis=0), src_r - src_r.mean(axis=0)
+        denom = float(np.sum(sc * sc))
+        if denom <= 0:
+            return None
+        s = float(np.sum(dc * sc)) / denom
+        t = dst.mean(axis=0) - s * src_r.mean(axis=0)
+        resid = np.linalg.norm(s * src_r + t - dst, axis=1)
+        spread = float(np.linalg.norm(dc, axis=1).max())
+        if not (s > 0 and spread > 0 and float(np.sqrt(np.mean(resid**2))) < 0.05 * spread):
             return None
         pose = np.eye(4)
         pose[:3, :3] = R @ T_kf[i0, :3, :3]
