@@ -12,6 +12,7 @@ pycolmap = pytest.importorskip("pycolmap")
 
 from softpipe.errors import ArgumentError, ConfigError  # noqa: E402
 from softpipe.slam import get_backend  # noqa: E402
+from softpipe.slam.base import CameraTrack  # noqa: E402
 from softpipe.slam.colmap import DEFAULTS, ColmapBackend  # noqa: E402
 
 from .test_orbslam3 import bending_trajectory, intrinsics, sequence  # noqa: E402
@@ -68,6 +69,7 @@ def test_model_holding_the_trajectory_start_is_kept() -> None:
     [
         ({"bogus": 1}, ConfigError, r"unknown parameter\(s\) \['bogus'\]"),
         ({"overlap": 0}, ArgumentError, r"overlap: found 0; expected an integer >= 1"),
+        ({"stride": 0}, ArgumentError, r"stride: found 0; expected an integer >= 1"),
         (
             {"vocab_tree": "/nonexistent/tree.bin"},
             ArgumentError,
@@ -78,6 +80,32 @@ def test_model_holding_the_trajectory_start_is_kept() -> None:
 def test_bad_params(params: dict[str, object], error: type[Exception], match: str) -> None:
     with pytest.raises(error, match=match):
         ColmapBackend().run([], intrinsics(320, 240), params)
+
+
+def test_stride_reconstructs_every_other_frame_and_interpolates_the_rest(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from .test_orbslam3 import _screw
+
+    seen: list[list[int]] = []
+
+    def reconstruct(self: object, frames: object, *args: object) -> CameraTrack:
+        idx = [i for i, _ in frames]  # type: ignore[attr-defined]
+        seen.append(idx)
+        n = len(idx)
+        f = np.array(idx)
+        return CameraTrack(
+            "colmap", f, _screw(f), np.full(n, "ok"), np.full(n, 40), np.zeros(n), info={"k": 1}
+        )
+
+    monkeypatch.setattr(ColmapBackend, "_reconstruct", reconstruct)
+    frames = [(i, np.zeros((240, 320), np.uint8)) for i in range(7)]
+    tr = ColmapBackend().run(frames, intrinsics(320, 240), {"stride": 2, "trajectory_start": 1})
+    assert seen == [[1, 3, 5]]
+    assert tr.backend == "colmap" and len(tr) == 7
+    assert tr.state.tolist() == ["not_initialized"] + ["ok"] * 5 + ["lost"]
+    assert np.allclose(tr.T_slam_C[1:6], _screw(np.arange(1, 6)), atol=1e-12)
+    assert tr.info["k"] == 1 and tr.info["stride"]["frames_interpolated"] == 2
 
 
 def test_too_few_frames(tmp_path: Path) -> None:

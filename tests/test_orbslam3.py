@@ -137,7 +137,7 @@ pyorbslam3 = pytest.importorskip("pyorbslam3")
 from softpipe.errors import ArgumentError, ConfigError  # noqa: E402
 from softpipe.slam import get_backend  # noqa: E402
 from softpipe.slam import orbslam3 as O  # noqa: E402
-from softpipe.slam.base import CameraTrack  # noqa: E402
+from softpipe.slam.base import CameraTrack, fill_skipped  # noqa: E402
 
 
 def test_settings_yaml_reads_back_in_opencv(tmp_path: Path) -> None:
@@ -163,6 +163,7 @@ def test_settings_yaml_reads_back_in_opencv(tmp_path: Path) -> None:
         ({"min_th_fast": 30}, ArgumentError, "expected min_th_fast <= ini_th_fast"),
         ({"runs": 0}, ArgumentError, r"runs: found 0; expected an integer >= 1"),
         ({"fps": 0}, ArgumentError, r"fps: found 0; expected > 0\.0"),
+        ({"stride": 0}, ArgumentError, r"stride: found 0; expected an integer >= 1"),
     ],
 )
 def test_bad_params(params: dict[str, object], error: type[Exception], match: str) -> None:
@@ -247,6 +248,108 @@ def test_runs_keep_the_run_with_most_ok_frames(monkeypatch: pytest.MonkeyPatch) 
     assert tr.info["runs"]["chosen"] == 1 and tr.state.tolist() == ["ok", "ok", "ok", "lost"]
     assert tr.info["runs"]["tracked_fraction"] == [0.25, 0.75, 0.5]
     assert tr.info["runs"]["tracked_fraction_spread"] == 0.5
+
+
+def _screw(frames: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Poses turning at a constant rate about one axis and moving at a constant velocity: their
+    slerp-and-linear interpolation at a frame between two of them is exactly the pose there."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.tile(np.eye(4), (len(frames), 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(np.outer(frames * 0.03, [0.3, -0.5, 0.81])).as_matrix()
+    T[:, :3, 3] = np.outer(frames, [0.01, -0.02, 0.005]) + np.array([0.1, 0.2, 0.3])
+    return T
+
+
+def test_skipped_frames_get_the_interpolation_of_their_fed_neighbours() -> None:
+    # Fed frames 0, 2, ..., 14 of 16 (stride 2). States of the fed frames, by frame:
+    fed_states = {
+        0: "not_initialized",
+        2: "ok",
+        4: "ok",
+        6: "recently_lost",
+        8: "lost",
+        10: "ok",
+        12: "other_map",
+        14: "ok",
+    }
+    fed_frames = np.array(sorted(fed_states), np.int64)
+    states = [fed_states[int(f)] for f in fed_frames]
+    posed = np.isin(states, ["ok", "recently_lost"])
+    T = _screw(fed_frames)
+    T[~posed] = np.nan
+    map_id = np.where(posed, 1, -1)
+    map_id[states.index("other_map")] = 0
+    fed = CameraTrack(
+        "orbslam3",
+        fed_frames,
+        T,
+        np.array(states),
+        np.arange(len(fed_frames)) * 10 + 50,
+        map_id,
+        keyframe=fed_frames == 4,
+    )
+    tr = fill_skipped(fed, np.arange(16, dtype=np.int64), {"x": 1}, 2)
+    assert tr.state.tolist() == [
+        "not_initialized",
+        "not_initialized",
+        "ok",
+        "ok",
+        "ok",
+        "recently_lost",
+        "recently_lost",
+        "lost",
+        "lost",
+        "lost",
+        "ok",
+        "lost",
+        "other_map",
+        "other_map",
+        "ok",
+        "lost",
+    ]
+    interpolated = [3, 5]
+    truth = _screw(np.arange(16, dtype=np.int64))
+    assert np.allclose(tr.T_slam_C[interpolated], truth[interpolated], atol=1e-12)
+    assert np.array_equal(tr.T_slam_C[fed_frames[posed]], T[posed])  # fed frames as they were
+    assert np.isnan(tr.T_slam_C[[0, 1, 7, 8, 9, 11, 12, 13, 15]]).all()
+    assert tr.tracked_points[3] == 60 and tr.tracked_points[5] == 70  # the fewer of the two
+    assert tr.map_id.tolist() == [-1, -1, 1, 1, 1, 1, 1, -1, -1, -1, 1, -1, 0, 0, 1, -1]
+    assert tr.keyframe is not None and np.flatnonzero(tr.keyframe).tolist() == [4]
+    assert tr.info["x"] == 1
+    assert tr.info["stride"] == {
+        "stride": 2,
+        "frames_fed": 8,
+        "frames_interpolated": 2,
+        "tracked_fraction_fed": 0.5,
+    }
+
+
+def test_stride_feeds_every_other_frame_from_the_trajectory_start(monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list[list[int]] = []
+
+    def run_once(self: object, frames: object, *args: object) -> CameraTrack:
+        idx = [i for i, _ in frames]  # type: ignore[attr-defined]
+        seen.append(idx)
+        n = len(idx)
+        return CameraTrack(
+            "orbslam3",
+            np.array(idx),
+            _screw(np.array(idx)),
+            np.full(n, "ok"),
+            np.full(n, 50),
+            np.zeros(n),
+            info={"map_segments": 1},
+        )
+
+    monkeypatch.setattr(O.OrbSlam3Backend, "_run_once", run_once)
+    frames = [(i, np.zeros((240, 320), np.uint8)) for i in range(10)]
+    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"stride": 3, "trajectory_start": 4})
+    assert seen == [[1, 4, 7]]
+    assert len(tr) == 10 and tr.state.tolist() == ["not_initialized"] + ["ok"] * 7 + ["lost"] * 2
+    assert np.allclose(tr.T_slam_C[1:8], _screw(np.arange(1, 8)), atol=1e-12)
+    text = O.settings_yaml(320, 240, intrinsics(320, 240).K, np.zeros(4), {**O.DEFAULTS, "stride": 3})
+    assert "Camera.fps: 10.0" in text  # the rate of the frames ORB-SLAM3 sees
 
 
 @pytest.mark.slow
@@ -356,3 +459,28 @@ def test_initial_keyframe_pose_is_recovered_from_the_keyframe_export() -> None:
         OrbSlam3Backend._initial_keyframe(frame, state, T, segment, segment == 0, 0, kf / fps, T_bad, fps)
         is None
     )
+
+
+def test_an_export_that_hangs_is_forked_again_and_one_that_crashes_is_given_up(tmp_path: Path) -> None:
+    import os
+    import signal
+    import time
+
+    marker, out = tmp_path / "first_try", tmp_path / "traj.txt"
+
+    def hangs_once(path: str) -> None:
+        if not marker.exists():
+            marker.write_text("")
+            time.sleep(60)  # as a child stuck on a copied mutex
+        Path(path).write_text("ok")
+
+    assert O._survives(hangs_once, out, timeout_s=0.5) == 2 and out.read_text() == "ok"
+    assert O._survives(lambda path: Path(path).write_text("ok"), out, timeout_s=5.0) == 1
+
+    def crashes(path: str) -> None:
+        Path(path).write_text("partial")
+        os.kill(os.getpid(), signal.SIGKILL)  # ended by a signal, as by a segmentation fault
+
+    out.unlink()
+    assert O._survives(crashes, out, timeout_s=5.0, attempts=2) == 0
+    assert not out.exists()  # no partial export left behind

@@ -9,7 +9,7 @@ of :mod:`softpipe.slam.align`, not of the backends.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -218,3 +218,85 @@ def to_gray(name: str, frame: int, image: np.ndarray, width: int, height: int) -
 def empty_poses(n: int) -> NDArray[np.float64]:
     """float64 (n, 4, 4) all NaN: the pose array of n untracked frames."""
     return np.full((n, 4, 4), np.nan)
+
+
+def strided(
+    frames: Iterable[tuple[int, np.ndarray]], stride: int, start: int, every: list[int]
+) -> Iterator[tuple[int, np.ndarray]]:
+    """The frames whose index is ``start`` plus a multiple of ``stride`` (before ``start`` too);
+    every index seen, fed or not, is appended to ``every`` (for :func:`fill_skipped`)."""
+    for i, img in frames:
+        every.append(int(i))
+        if (int(i) - start) % stride == 0:
+            yield int(i), img
+
+
+_STATE_RANK = {"ok": 0, "recently_lost": 1}
+
+
+def fill_skipped(
+    fed: CameraTrack, every: NDArray[np.int64], info: dict[str, Any], stride: int
+) -> CameraTrack:
+    """The track over ``every`` frame from the track of the frames a backend was fed (``stride``).
+
+    A frame between two fed frames that both have a pose (they are then in the kept map) gets the
+    SE(3) interpolation of the two (slerp and linear, :func:`softpipe.interpolate.interpolate_poses`
+    over the frame index), the worse of their two states and the fewer of their tracked points;
+    any other skipped frame takes the state and map of the fed frame before it ("lost" when that
+    one has a pose), with no pose. ``info["stride"]`` records what was interpolated.
+    """
+    from softpipe.geometry import pose7_or_nan, transform_from_pose7
+    from softpipe.interpolate import interpolate_poses
+
+    if len(every) > 1 and np.any(np.diff(every) <= 0):
+        raise ArgumentError(f"{fed.backend}: frame indices must be strictly increasing")
+    n = len(every)
+    pos = np.searchsorted(every, fed.frame)
+    is_fed = np.zeros(n, dtype=bool)
+    is_fed[pos] = True
+    state = np.full(n, "not_initialized", dtype="<U16")
+    T = np.full((n, 4, 4), np.nan)
+    points = np.zeros(n, np.int64)
+    map_id = np.full(n, -1, np.int64)
+    keyframe = np.zeros(n, dtype=bool)
+    state[pos], T[pos], points[pos], map_id[pos] = fed.state, fed.T_slam_C, fed.tracked_points, fed.map_id
+    assert fed.keyframe is not None
+    keyframe[pos] = fed.keyframe
+    skipped = np.flatnonzero(~is_fed)
+    interpolated = np.zeros(n, dtype=bool)
+    if skipped.size and len(fed):
+        prev = np.searchsorted(fed.frame, every[skipped], side="right") - 1
+        has_prev = prev >= 0
+        nxt = np.minimum(prev + 1, len(fed) - 1)
+        posed = fed.posed
+        both = has_prev & (prev + 1 < len(fed)) & posed[np.maximum(prev, 0)] & posed[nxt]
+        both &= fed.map_id[np.maximum(prev, 0)] == fed.map_id[nxt]
+        if both.any():
+            # Frame indices as seconds: only the two fed frames around a skipped one are bridged.
+            pose, ok = interpolate_poses(
+                fed.frame * 1_000_000_000,
+                pose7_or_nan(fed.T_slam_C),
+                posed,
+                every[skipped[both]] * 1_000_000_000,
+                max_gap_s=float(stride),
+            )
+            rows = skipped[both][ok]
+            a, b = prev[both][ok], nxt[both][ok]
+            T[rows] = transform_from_pose7(pose[ok])
+            worse = np.maximum([_STATE_RANK[s] for s in fed.state[a]], [_STATE_RANK[s] for s in fed.state[b]])
+            state[rows] = np.where(worse == 0, "ok", "recently_lost")
+            points[rows] = np.minimum(fed.tracked_points[a], fed.tracked_points[b])
+            map_id[rows] = fed.map_id[a]
+            interpolated[rows] = True
+        rest = ~interpolated[skipped] & has_prev
+        r, pr = skipped[rest], prev[rest]
+        state[r] = np.where(np.isin(fed.state[pr], ["ok", "recently_lost"]), "lost", fed.state[pr])
+        map_id[r] = np.where(fed.state[pr] == "other_map", fed.map_id[pr], -1)
+    info = dict(info)
+    info["stride"] = {
+        "stride": stride,
+        "frames_fed": len(fed),
+        "frames_interpolated": int(interpolated.sum()),
+        "tracked_fraction_fed": fed.tracked_fraction,
+    }
+    return CameraTrack(fed.backend, every, T, state, points, map_id, fed.map_points, keyframe, info)

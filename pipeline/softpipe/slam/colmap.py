@@ -30,6 +30,8 @@ from softpipe.slam.base import (
     check_params,
     distortion_model,
     empty_poses,
+    fill_skipped,
+    strided,
     to_gray,
 )
 
@@ -51,6 +53,9 @@ DEFAULTS: dict[str, Any] = {
     # Smallest triangulation angle (deg) of the initial pair. COLMAP's 16 deg refuses a tip camera's
     # short calibration move (a few cm at half a metre: 5-10 deg); 4 deg still gives stable depth.
     "init_min_tri_angle": 4.0,
+    # Reconstruct every stride-th frame from the trajectory start on (1: every frame); the frames
+    # between two registered ones get the SE(3) interpolation of their poses (base.fill_skipped).
+    "stride": 1,
 }
 
 
@@ -75,7 +80,7 @@ class ColmapBackend:
         import pycolmap
 
         p = check_params(NAME, params, DEFAULTS)
-        for key, lo in (("max_features", 16), ("overlap", 1), ("min_model_size", 2)):
+        for key, lo in (("max_features", 16), ("overlap", 1), ("min_model_size", 2), ("stride", 1)):
             if int(p[key]) < lo:
                 raise ArgumentError(f"estimate.colmap.{key}: found {p[key]}; expected an integer >= {lo}")
         if p["vocab_tree"] is not None and not Path(p["vocab_tree"]).is_file():
@@ -105,8 +110,14 @@ class ColmapBackend:
         timings: dict[str, float] = {}
         saved_level = pycolmap.logging.minloglevel
         pycolmap.logging.minloglevel = int(p["log_level"])  # COLMAP logs to stderr through glog
+        stride = int(p["stride"])
+        every: list[int] = []  # every frame index given, reconstructed or not
+        fed = strided(frames, stride, int(p["trajectory_start"]), every)
         try:
-            return self._reconstruct(frames, width, height, model, cam_params, p, timings, pycolmap, cv2)
+            track = self._reconstruct(fed, width, height, model, cam_params, p, timings, pycolmap, cv2)
+            if stride > 1:
+                return fill_skipped(track, np.asarray(every, np.int64), dict(track.info), stride)
+            return track
         finally:
             pycolmap.logging.minloglevel = saved_level
 

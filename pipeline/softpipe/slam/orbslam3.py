@@ -63,6 +63,8 @@ from softpipe.slam.base import (
     check_params,
     distortion_model,
     empty_poses,
+    fill_skipped,
+    strided,
     to_gray,
 )
 from softpipe.slam.vocab import DEFAULT_VOCABULARY
@@ -85,6 +87,9 @@ DEFAULTS: dict[str, Any] = {
     # monocular tracker refuses new keyframes while local mapping is busy; fed faster than local
     # mapping keeps up, the map stops growing and tracking dies once the view leaves it.
     "pace_fps": 20.0,
+    # Track every stride-th frame from the trajectory start on (1: every frame); the frames between
+    # two tracked ones get the SE(3) interpolation of their poses (see _fill_skipped).
+    "stride": 1,
 }
 
 _STATE = {
@@ -166,7 +171,8 @@ def settings_yaml(
         *camera[1:],
         f"Camera.width: {int(width)}",
         f"Camera.height: {int(height)}",
-        f"Camera.fps: {_real(p['fps'])}",
+        # The rate of the frames ORB-SLAM3 sees (it spaces keyframes by it).
+        f"Camera.fps: {_real(float(p['fps']) / int(p.get('stride', 1)))}",
         "Camera.RGB: 0",  # softpipe passes grayscale
         f"ORBextractor.nFeatures: {int(p['n_features'])}",
         f"ORBextractor.scaleFactor: {_real(p['scale_factor'])}",
@@ -197,6 +203,7 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
         ("ini_th_fast", 1),
         ("min_th_fast", 1),
         ("runs", 1),
+        ("stride", 1),
     ):
         if int(p[key]) < lo:
             raise ArgumentError(f"estimate.orbslam3.{key}: found {p[key]}; expected an integer >= {lo}")
@@ -272,44 +279,49 @@ def _umeyama(
     return s, R, mu_d - s * R @ mu_s
 
 
-def _survives(export: Any, path: Path, timeout_s: float = 30.0) -> bool:
-    """Run one of ORB-SLAM3's trajectory exports in a forked child; False if it crashed.
+def _survives(export: Any, path: Path, timeout_s: float = 3.0, attempts: int = 3) -> int:
+    """Run one of ORB-SLAM3's trajectory exports in a forked child; the attempts it took, or 0.
 
     ORB-SLAM3's ``SaveTrajectoryEuRoC`` dereferences keyframes of other or erased maps and ends
     the process with a segmentation fault on some runs (seen deterministically on 1080p trials
     with map resets). The exports only refine poses the tracker already gave, so a crash must not
-    cost the run: the export runs in a fork (the SLAM threads are shut down by then), and a
-    failed export is simply not used.
+    cost the run: the export runs in a fork, and a failed export is simply not used.
+
+    ``System::Shutdown`` of ORB-SLAM3 1.0 asks local mapping and loop closing to finish but does
+    not wait for them (that loop is commented out), so a fork right after it can copy a mutex one
+    of them holds: the child then waits forever. It is killed after ``timeout_s`` (an export
+    takes well under a second) and the export is forked again, by when the thread has let go.
     """
     if not hasattr(os, "fork"):  # pragma: no cover - not POSIX
         export(str(path))
-        return True
-    sys.stdout.flush()
-    sys.stderr.flush()
-    pid = os.fork()
-    if pid == 0:  # child: export, then leave without running Python's exit handlers
-        code = 1
-        try:
-            export(str(path))
-            code = 0
-        finally:
-            os._exit(code)
-    # The export takes well under a second; a child stuck on a lock the fork copied is killed.
-    deadline = time.monotonic() + timeout_s
-    while True:
-        done, status = os.waitpid(pid, os.WNOHANG)
-        if done:
-            break
-        if time.monotonic() > deadline:
-            os.kill(pid, 9)
-            os.waitpid(pid, 0)
-            status = -1
-            break
-        time.sleep(0.01)
-    ok = status != -1 and os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
-    if not ok and path.exists():
-        path.unlink()  # a partial file from a crashed export
-    return ok
+        return 1
+    for attempt in range(1, attempts + 1):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        pid = os.fork()
+        if pid == 0:  # child: export, then leave without running Python's exit handlers
+            code = 1
+            try:
+                export(str(path))
+                code = 0
+            finally:
+                os._exit(code)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                break
+            if time.monotonic() > deadline:
+                os.kill(pid, 9)
+                os.waitpid(pid, 0)
+                status = -1
+                break
+            time.sleep(0.005)
+        if status != -1 and os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0:
+            return attempt
+        if path.exists():
+            path.unlink()  # a partial file from a crashed export
+    return 0
 
 
 def _read_euroc(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -344,8 +356,11 @@ class OrbSlam3Backend:
         model = distortion_model(intrinsics)
         settings_text = settings_yaml(width, height, K, dist, p, model)
         runs = int(p["runs"])
+        stride = int(p["stride"])
+        every: list[int] = []  # every frame index given, fed or not
         source: Iterable[tuple[int, NDArray[np.uint8]]] = (
-            (int(i), to_gray(NAME, int(i), img, width, height)) for i, img in frames
+            (i, to_gray(NAME, i, img, width, height))
+            for i, img in strided(frames, stride, int(p["trajectory_start"]), every)
         )
         if runs > 1:
             source = list(source)
@@ -364,6 +379,8 @@ class OrbSlam3Backend:
             "tracked_fraction": fractions,
             "tracked_fraction_spread": float(np.max(fractions) - np.min(fractions)),
         }
+        if stride > 1:
+            return fill_skipped(chosen, np.asarray(every, np.int64), info, stride)
         return CameraTrack(
             NAME,
             chosen.frame,
@@ -455,10 +472,14 @@ class OrbSlam3Backend:
                 # ORB-SLAM3's exports dereference the first keyframe without checking that the
                 # map has one: a run that never initialised must not call them.
                 if idx and any(st in ("ok", "recently_lost", "lost") for st in states):
-                    crashed = [
-                        not _survives(slam.save_trajectory_euroc, export),
-                        not _survives(slam.save_keyframe_trajectory_euroc, kf_export),
+                    t0 = time.perf_counter()
+                    tries = [
+                        _survives(slam.save_trajectory_euroc, export),
+                        _survives(slam.save_keyframe_trajectory_euroc, kf_export),
                     ]
+                    crashed = [n == 0 for n in tries]
+                    timings["export_s"] = time.perf_counter() - t0
+                    timings["export_attempts"] = float(sum(n if n else 3 for n in tries))
                     # counted with the timings so that estimate.json shows it
                     timings["exports_crashed"] = float(sum(crashed))
                 log_tail = (text + reader.read())[-4000:]

@@ -627,12 +627,20 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             vo_info["time_s"] = round(timings[f"bridge_{cam.name}_s"], 3)
         s0_poses[cam.name] = (fdf["frame"].to_numpy(), fdf["t_ns"].to_numpy(), T_meas)
         traj = slice(t0, None)
+        # Frames the backend skipped (its ``stride``) and filled in between two tracked ones.
+        stride = int(dict(track.info).get("stride", {}).get("stride", 1))
+        interpolated = posed & ((track.frame - t0) % stride != 0)
         cam_info[cam.name] = {
             "backend": params.backend,
             "segment": cam.segment,
             "tracked_fraction": float(np.mean(track.state[traj] == "ok")),
             "tracked_fraction_all_frames": track.tracked_fraction,
             "posed_fraction": float(np.mean(posed[traj])),
+            "stride": stride,
+            "interpolated_fraction": float(np.mean(interpolated[traj])),
+            "tracked_fraction_fed": float(
+                np.mean(track.state[traj][(track.frame[traj] - t0) % stride == 0] == "ok")
+            ),
             "bridged_fraction": float(np.mean(bridged[traj])),
             "covered_fraction": float(np.mean((posed | bridged)[traj])),
             "rotation_odometry": json_safe(vo_info),
@@ -776,7 +784,10 @@ class _CameraDoc(BaseModel):
 
     model_config = ConfigDict(extra="allow")
     backend: str
-    tracked_fraction: float = Field(description="fraction of trajectory frames tracked (state ok)")
+    tracked_fraction: float = Field(
+        description="fraction of trajectory frames tracked (state ok; with a backend stride, a skipped frame "
+        "between two ok frames is ok, and tracked_fraction_fed counts the frames the backend saw)"
+    )
     scale: float = Field(description="metres per SLAM unit")
     scale_source: Literal["calibration", "kinematics"]
     trajectory_start_frame: int
