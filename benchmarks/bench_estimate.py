@@ -1,6 +1,7 @@
 """Throughput of the whole estimate stage (JSON on stdout): frames/s per backend and resolution.
 
-    python benchmarks/bench_estimate.py [--backends orbslam3,colmap] [--colmap-frames 40] [--keep DIR]
+    python benchmarks/bench_estimate.py [--backends orbslam3,colmap] [--variant stride=1,pace_fps=0 ...]
+        [--colmap-frames 40] [--keep DIR]
 
 Clips: the paper-sim trial sim_traj2_L030_p0 (60 calibration + 120 trajectory frames, room scene)
 rendered at 640x480 (the preset) and at 960x540 (same 61.9 degree field of view), written as
@@ -8,10 +9,12 @@ trial folders and ingested; then ``run_estimate`` is timed, which decodes the H.
 SLAM (in its child process, as in production), aligns to S0 and projects onto the PCC model.
 frames/s = frames in the video / wall time of run_estimate, decode and process start included.
 
-ORB-SLAM3 is run with its default feeding pace (``estimate.orbslam3.pace_fps`` = 20: the stage
-cannot go faster than that by design, see softpipe.slam.orbslam3) and unpaced (``pace_fps`` = 0,
-the tracker's own speed). COLMAP runs on a short clip (``--colmap-frames`` frames: 2/3 calibration
-move, 1/3 trajectory) at 640x480 only: it is offline SfM at about a second a frame.
+ORB-SLAM3 is run with its defaults (every frame, fed at no more than ``estimate.orbslam3.pace_fps``
+= 20 a second: the stage cannot go faster than that by design, see softpipe.slam.orbslam3) and
+with each ``--variant`` (``estimate.orbslam3`` keys, comma-separated ``key=value``; by default
+unpaced, ``pace_fps=0``, and every second frame, ``stride=2``). COLMAP runs on a short clip
+(``--colmap-frames`` frames: 2/3 calibration move, 1/3 trajectory) at 640x480 only: it is offline
+SfM at about a second a frame.
 Targets for ORB-SLAM3 on a 2-core machine: >= 30 frames/s at 640x480 and >= 15 at 960x540.
 Figures measured on a shared machine are provisional.
 """
@@ -76,14 +79,33 @@ def _time_estimate(interim: Path, out: Path, values: dict[str, Any]) -> dict[str
     }
 
 
+def _variant(text: str) -> dict[str, float]:
+    """``'stride=1,pace_fps=0'`` -> ``{'stride': 1, 'pace_fps': 0.0}`` (integers stay integers)."""
+    out: dict[str, float] = {}
+    for item in text.split(","):
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise SystemExit(f"--variant {text!r}: expected comma-separated key=value items, found {item!r}")
+        out[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else float(value)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--backends", default="orbslam3,colmap")
     ap.add_argument("--sizes", default="640x480,960x540", help="ORB-SLAM3 resolutions")
+    ap.add_argument(
+        "--variant",
+        action="append",
+        default=None,
+        help="ORB-SLAM3 parameters to time beside the defaults, e.g. 'stride=2' or 'stride=2,pace_fps=30' "
+        "(repeatable; default: pace_fps=0 and stride=2)",
+    )
     ap.add_argument("--colmap-frames", type=int, default=40)
     ap.add_argument("--keep", type=Path, default=None, help="keep the clips and outputs in this folder")
     a = ap.parse_args(argv)
     backends = a.backends.split(",")
+    variants = [{}] + [_variant(v) for v in (a.variant or ["pace_fps=0", "stride=2"])]
     with tempfile.TemporaryDirectory(prefix="bench_estimate_") as tmp:
         work = a.keep or Path(tmp)
         results: list[dict[str, Any]] = []
@@ -93,10 +115,15 @@ def main(argv: list[str] | None = None) -> int:
                 t0 = time.perf_counter()
                 interim = _prepare(work, w, h, None)
                 prep = round(time.perf_counter() - t0, 1)
-                for pace in (20.0, 0.0):
-                    values = {"backend": "orbslam3", "orbslam3": {"pace_fps": pace}}
-                    out = work / "processed" / f"{interim.name}_pace{pace:g}"
-                    row = {"backend": "orbslam3", "size": size, "pace_fps": pace, "prepare_s": prep}
+                for k, variant in enumerate(variants):
+                    values = {"backend": "orbslam3", "orbslam3": variant}
+                    out = work / "processed" / f"{interim.name}_{k}"
+                    row = {
+                        "backend": "orbslam3",
+                        "size": size,
+                        "orbslam3": variant or "defaults",
+                        "prepare_s": prep,
+                    }
                     row |= _time_estimate(interim, out, values)
                     row["target_frames_per_s"] = TARGETS.get(size)
                     row["meets_target"] = row["frames_per_s"] >= TARGETS.get(size, 0.0)
