@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from softpipe.errors import SlamError
 from softpipe.geometry import transform_from_pose7
 from softpipe.sources.tables import write_json
 from softpipe.stages.batch import run_stage_batch
@@ -149,6 +150,30 @@ def test_frames_missing_from_slam_are_bridged_by_rotation_odometry(
     assert np.abs(shape.loc[cut, "dx"] - q_true.loc[cut, "dx"]).max() < 5e-4
     assert np.abs(shape.loc[cut, "dy"] - q_true.loc[cut, "dy"]).max() < 5e-4
     assert (shape.loc[cut, "dl"] == 0.0).all()
+
+
+def test_rotation_odometry_run_alongside_gives_the_same_rotations(tiny_raw: Path, tmp_path: Path) -> None:
+    """The odometry's child process (nice 19, started beside SLAM) against the same call in-process."""
+    from softpipe.geometry import rotation_angle
+    from softpipe.sources.intrinsics import read_intrinsics
+    from softpipe.stages.estimate import EstimateParams, _AlongsideOdometry, _odometry
+
+    trial = tiny_raw / "tiny"
+    intr = read_intrinsics(trial / "intrinsics.yaml")
+    args = (trial / "tip.mp4", None, intr, 90, 30, EstimateParams())
+    with _AlongsideOdometry(args) as job:
+        relative, info = job.result()
+    here, here_info = _odometry(*args)
+    assert info["alongside"] is True and info["odometry_s"] > 0
+    assert info["pairs_measured"] == here_info["pairs_measured"] == 59
+    assert np.isnan(relative[:31]).all() and np.isfinite(relative[31:]).all()
+    assert rotation_angle(np.einsum("nji,njk->nik", relative[31:], here[31:])).max() < 1e-6
+
+    with pytest.raises(SlamError, match="decoded 90 frames for rotation odometry, the index has 95"):
+        _AlongsideOdometry((*args[:3], 95, 30, args[5])).result()
+    job = _AlongsideOdometry(args)
+    job.cancel()  # stopped before it is done: no result, no process left
+    assert not job._child.is_alive()
 
 
 def test_pipeline_end_to_end_with_orbslam3(tiny_raw: Path, tmp_path: Path) -> None:

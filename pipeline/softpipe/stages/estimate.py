@@ -24,7 +24,9 @@ Ground truth is never read here.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -92,6 +94,11 @@ class EstimateParams(BaseModel):
         True,
         description="where SLAM gives no pose, bridge the camera's orientation with rotation-only visual "
         "odometry from the nearest SLAM poses (or the straight start) and fit those frames on rotation",
+    )
+    bridge_alongside: bool = Field(
+        True,
+        description="start the rotation odometry beside SLAM at the lowest CPU priority, so that it is "
+        "ready when SLAM lost frames (and dropped when SLAM tracked every frame); false: only after SLAM",
     )
     bridge_max_corners: int = Field(
         400, ge=50, le=5000, description="rotation odometry: corners tracked between consecutive frames"
@@ -382,6 +389,72 @@ def _odometry(
     return relative, info
 
 
+def _odometry_child(conn: Any, args: tuple[Any, ...]) -> None:
+    """Body of the alongside odometry's child process: :func:`_odometry` at the lowest priority."""
+    with contextlib.suppress(OSError):
+        os.nice(19)  # only the CPU time SLAM leaves idle
+    try:
+        t0 = time.perf_counter()
+        relative, info = _odometry(*args)
+        info["alongside"] = True
+        info["odometry_s"] = round(time.perf_counter() - t0, 3)
+        result: tuple[str, Any] = ("ok", (relative, info))
+    except BaseException as err:  # sent to the parent, which raises it there
+        result = ("error", err)
+    try:
+        conn.send(result)
+    finally:
+        conn.close()
+
+
+class _AlongsideOdometry:
+    """:func:`_odometry` run in a child process at nice 19 while the camera's SLAM runs.
+
+    Paced SLAM leaves a core mostly idle; a nice-19 process gets that time and little else (an
+    unprivileged process cannot raise its priority again, so what is left after SLAM runs at
+    nice 19 too, on an otherwise idle machine). ``result()`` waits for it and raises its error;
+    ``cancel()`` (also on leaving the ``with`` block) stops it.
+    """
+
+    def __init__(self, args: tuple[Any, ...]) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self._receive, send = ctx.Pipe(duplex=False)
+        self._child = ctx.Process(target=_odometry_child, args=(send, args), daemon=True)
+        self._child.start()
+        send.close()
+        self._video = args[0]
+
+    def result(self) -> tuple[FloatArray, dict[str, Any]]:
+        try:
+            kind, payload = self._receive.recv()
+        except EOFError:  # the child ended without sending
+            self._child.join(10.0)
+            raise SlamError(
+                f"{self._video}: the rotation odometry's process ended without a result "
+                f"(exit code {self._child.exitcode})"
+            ) from None
+        finally:
+            self.cancel()
+        if kind == "error":
+            raise payload
+        relative, info = payload
+        return relative, info
+
+    def cancel(self) -> None:
+        if self._child.is_alive():
+            self._child.kill()
+        self._child.join()
+        self._receive.close()
+
+    def __enter__(self) -> _AlongsideOdometry:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.cancel()
+
+
 def _late_tie_pose(robot: Any, ci: int, relative: FloatArray, t0: int, tie: int) -> FloatArray | None:
     """T_S0_C at ``tie`` > t0 from the odometry chained from the straight start, or None.
 
@@ -487,194 +560,211 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
 
     # Base to tip (Algorithm 1 order): a distal camera's kinematic scale needs the proximal fit.
     order = sorted(range(len(spec.cameras)), key=lambda k: robot.cameras[k].segment)
-    for ci in order:
-        cam = spec.cameras[ci]
-        t_cam = time.perf_counter()
-        files = trial.files(cam.name)
-        fdf = frames_df[frames_df["camera"] == cam.name].sort_values("frame")
-        if fdf.empty:
-            raise TrialError(f"{interim_dir / 'frames.parquet'}: no frames for camera {cam.name!r}")
-        vindex = index_video(files.video, files.timestamps)
-        intr, note = fit_to_video(read_intrinsics(files.intrinsics), vindex.width, vindex.height)
-        if note:
-            warnings.append(f"camera {cam.name}: {note}")
-        t0 = cam.calibration.last_frame + 1 if cam.calibration is not None else 0
-        size = _slam_size(vindex.width, vindex.height, params.slam_max_width)
-        if size is not None:
-            # ORB-SLAM3 is tuned for VGA-class images: at 1080p its fixed feature budget spreads over
-            # four times the pixels, extraction costs more per frame, and initialisation on the
-            # lab's repetitive checkerboard floor failed; the calibration is scaled to match.
-            intr, note = fit_to_video(intr, *size)
-            warnings.append(f"camera {cam.name}: SLAM ran at {size[0]}x{size[1]} ({note})")
-        track = _run_backend(
-            params.backend,
-            files.video,
-            intr,
-            _backend_params(params, cam.name, fdf["t_camera_ns"].to_numpy(), t0, _fps(vindex)),
-            isolate=params.isolate_backend,
-            retries=params.crash_retries,
-            size=size,
-            timeout_s=_slam_timeout(params, len(fdf)),
-        )
-        if len(track) != len(fdf) or not np.array_equal(track.frame, fdf["frame"].to_numpy()):
-            raise SlamError(
-                f"camera {cam.name}: backend {params.backend!r} returned {len(track)} frames, "
-                f"the video index has {len(fdf)}"
+    with contextlib.ExitStack() as alongside:  # odometry children still running are stopped
+        for ci in order:
+            cam = spec.cameras[ci]
+            t_cam = time.perf_counter()
+            files = trial.files(cam.name)
+            fdf = frames_df[frames_df["camera"] == cam.name].sort_values("frame")
+            if fdf.empty:
+                raise TrialError(f"{interim_dir / 'frames.parquet'}: no frames for camera {cam.name!r}")
+            vindex = index_video(files.video, files.timestamps)
+            intr, note = fit_to_video(read_intrinsics(files.intrinsics), vindex.width, vindex.height)
+            if note:
+                warnings.append(f"camera {cam.name}: {note}")
+            t0 = cam.calibration.last_frame + 1 if cam.calibration is not None else 0
+            size = _slam_size(vindex.width, vindex.height, params.slam_max_width)
+            if size is not None:
+                # ORB-SLAM3 is tuned for VGA-class images: at 1080p its fixed feature budget spreads over
+                # four times the pixels, extraction costs more per frame, and initialisation on the
+                # lab's repetitive checkerboard floor failed; the calibration is scaled to match.
+                intr, note = fit_to_video(intr, *size)
+                warnings.append(f"camera {cam.name}: SLAM ran at {size[0]}x{size[1]} ({note})")
+            # Started beside SLAM at the lowest CPU priority, the rotation odometry is usually done by
+            # the time SLAM is (paced SLAM leaves a core mostly idle); dropped when SLAM tracked all.
+            vo_job = (
+                alongside.enter_context(_AlongsideOdometry((files.video, size, intr, len(fdf), t0, params)))
+                if params.bridge_lost
+                and params.bridge_alongside
+                and params.isolate_backend
+                and params.backend != "replay"
+                else None
             )
-        if t0 >= len(track):
-            raise TrialError(
-                f"{trial.yaml_path}: cameras[{ci}].calibration.last_frame = {t0 - 1} leaves no trajectory "
-                f"frames in a video of {len(track)} frames"
+            track = _run_backend(
+                params.backend,
+                files.video,
+                intr,
+                _backend_params(params, cam.name, fdf["t_camera_ns"].to_numpy(), t0, _fps(vindex)),
+                isolate=params.isolate_backend,
+                retries=params.crash_retries,
+                size=size,
+                timeout_s=_slam_timeout(params, len(fdf)),
             )
-        # RECENTLY_LOST poses are the motion model's guesses while the tracker searches; a few
-        # frames of them bridge a short dropout, a long run of them drifts without measurement.
-        posed = track.posed & ~_stale_guesses(track.state, params.recently_lost_max_frames)
-        traj_posed = np.flatnonzero(posed[t0:])
-        if traj_posed.size == 0:
-            raise SlamError(
-                f"camera {cam.name}: {params.backend} never tracked a trajectory frame "
-                f"(states: {dict(zip(*np.unique(track.state, return_counts=True), strict=True))}); "
-                "check the video's texture and lighting, the intrinsics, or try another backend"
-            )
-        tie = t0 + int(traj_posed[0])
-        if tie != t0:
-            warnings.append(
-                f"camera {cam.name}: not tracked at t0 (frame {t0}); S0 tied at frame {tie} instead, "
-                "where the robot is assumed still straight"
-            )
-        # Scale: calibration baseline when available (and asked), else kinematics.
-        calib = cam.calibration
-        use_calib = (
-            params.scale in ("auto", "calibration") and calib is not None and calib.baseline_m is not None
-        )
-        if params.scale == "calibration" and not use_calib:
-            raise TrialError(
-                f"{trial.yaml_path}: estimate.scale is 'calibration' but cameras[{ci}] has no "
-                "calibration.baseline_m"
-            )
-        T_slam = track.T_slam_C.copy()
-        T_slam[~posed] = np.nan
-        if use_calib and params.scale == "auto":
-            assert calib is not None
-            # The baseline is the metric length of the whole move; when SLAM initialises part-way
-            # through it, the SLAM length of the tracked part cannot be compared with it.
-            tracked_move = np.flatnonzero(posed[calib.first_frame : calib.last_frame + 1])
-            first_ok = calib.first_frame + int(tracked_move[0]) if tracked_move.size else None
-            if first_ok is None or first_ok > calib.first_frame + params.calibration_slack_frames:
-                use_calib = False
-                warnings.append(
-                    f"camera {cam.name}: SLAM tracked the calibration move only from frame {first_ok} "
-                    f"(move {calib.first_frame}..{calib.last_frame}); scale from the kinematics instead"
+            if len(track) != len(fdf) or not np.array_equal(track.frame, fdf["frame"].to_numpy()):
+                raise SlamError(
+                    f"camera {cam.name}: backend {params.backend!r} returned {len(track)} frames, "
+                    f"the video index has {len(fdf)}"
                 )
-        if use_calib:
-            assert calib is not None and calib.baseline_m is not None
-            scale, diag = align.scale_from_baseline(
-                T_slam,
-                calib.first_frame,
-                calib.last_frame,
-                calib.baseline_m,
-                window=params.calibration_window,
-            )
-            source = "calibration"
-            implausible = _implausible_move(diag)
-            if implausible and params.scale == "auto":
-                warnings.append(
-                    f"camera {cam.name}: in SLAM the calibration move {implausible}; "
-                    "scale from the kinematics instead"
+            if t0 >= len(track):
+                raise TrialError(
+                    f"{trial.yaml_path}: cameras[{ci}].calibration.last_frame = {t0 - 1} leaves no "
+                    f"trajectory frames in a video of {len(track)} frames"
                 )
-                use_calib = False
-        if not use_calib:
-            q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), params.lambda_R)
-            scale, diag = align.scale_from_kinematics(
-                T_slam, robot, ci, tie, q_proximal=q_prox, lambda_R=params.lambda_R
-            )
-            source = "kinematics"
-            if diag.get("at_bound"):
-                warnings.append(
-                    f"camera {cam.name}: the kinematic scale {scale:.3g} lies on its search bound: the "
-                    "trajectory does not constrain it (too little bending, or SLAM translation inconsistent "
-                    "with the PCC model); treat this camera's translation as unreliable"
+            # RECENTLY_LOST poses are the motion model's guesses while the tracker searches; a few
+            # frames of them bridge a short dropout, a long run of them drifts without measurement.
+            posed = track.posed & ~_stale_guesses(track.state, params.recently_lost_max_frames)
+            traj_posed = np.flatnonzero(posed[t0:])
+            if traj_posed.size == 0:
+                raise SlamError(
+                    f"camera {cam.name}: {params.backend} never tracked a trajectory frame "
+                    f"(states: {dict(zip(*np.unique(track.state, return_counts=True), strict=True))}); "
+                    "check the video's texture and lighting, the intrinsics, or try another backend"
                 )
-        T_S0_C0 = align.initial_camera_pose(robot, ci)
-        bridge = params.bridge_lost and not (track.state[t0:] == "ok").all()
-        relative: FloatArray | None = None
-        vo_info: dict[str, Any] = {}
-        T_tie = T_S0_C0
-        if bridge:
-            t_vo = time.perf_counter()
-            relative, vo_info = _odometry(files.video, size, intr, len(track), t0, params)
-            timings[f"bridge_{cam.name}_s"] = time.perf_counter() - t_vo
-            late = _late_tie_pose(robot, ci, relative, t0, tie) if tie != t0 else None
-            if late is not None:
-                T_tie = late
+            tie = t0 + int(traj_posed[0])
+            if tie != t0:
                 warnings.append(
-                    f"camera {cam.name}: S0 tied at frame {tie} to the pose the rotation odometry gives "
-                    "there (chained from the straight start at t0)"
+                    f"camera {cam.name}: not tracked at t0 (frame {t0}); S0 tied at frame {tie} instead, "
+                    "where the robot is assumed still straight"
                 )
-        T_S0 = align.slam_to_s0(T_slam, T_tie, scale, tie)
-        T_meas = T_S0
-        bridged = np.zeros(len(track), dtype=bool)
-        R_bridged = np.full((len(track), 3, 3), np.nan)
-        if bridge:
-            assert relative is not None
-            t_vo = time.perf_counter()
-            R_bridged, bridged, rejected, more = _bridge(relative, T_S0, track.state, posed, t0, T_S0_C0)
-            vo_info.update(more)
-            T_meas = T_S0.copy()
-            T_meas[rejected] = np.nan
-            T_meas[bridged] = _rotation_only(R_bridged[bridged])  # the projection fits these on rotation
-            timings[f"bridge_{cam.name}_s"] += time.perf_counter() - t_vo
-            vo_info["time_s"] = round(timings[f"bridge_{cam.name}_s"], 3)
-        s0_poses[cam.name] = (fdf["frame"].to_numpy(), fdf["t_ns"].to_numpy(), T_meas)
-        traj = slice(t0, None)
-        # Frames the backend skipped (its ``stride``) and filled in between two tracked ones.
-        stride = int(dict(track.info).get("stride", {}).get("stride", 1))
-        interpolated = posed & ((track.frame - t0) % stride != 0)
-        cam_info[cam.name] = {
-            "backend": params.backend,
-            "segment": cam.segment,
-            "tracked_fraction": float(np.mean(track.state[traj] == "ok")),
-            "tracked_fraction_all_frames": track.tracked_fraction,
-            "posed_fraction": float(np.mean(posed[traj])),
-            "stride": stride,
-            "interpolated_fraction": float(np.mean(interpolated[traj])),
-            "tracked_fraction_fed": float(
-                np.mean(track.state[traj][(track.frame[traj] - t0) % stride == 0] == "ok")
-            ),
-            "bridged_fraction": float(np.mean(bridged[traj])),
-            "covered_fraction": float(np.mean((posed | bridged)[traj])),
-            "rotation_odometry": json_safe(vo_info),
-            "frames_total": len(track),
-            "trajectory_start_frame": t0,
-            "tie_frame": tie,
-            "scale": float(scale),
-            "scale_source": source,
-            "scale_diagnostics": json_safe(diag),
-            "states": {
-                str(k): int(v) for k, v in zip(*np.unique(track.state, return_counts=True), strict=True)
-            },
-            "maps": sorted({int(m) for m in track.map_id if m >= 0}),
-            "backend_info": json_safe(dict(track.info)),
-            "intrinsics": str(files.intrinsics.name),
-        }
-        slam_rows.append(
-            pd.DataFrame(
-                {
-                    "backend": params.backend,
-                    "run": int(track.info.get("kept_run", 0)) if isinstance(track.info, dict) else 0,
-                    "camera": cam.name,
-                    "frame": track.frame,
-                    "t_ns": fdf["t_ns"].to_numpy(),
-                    "state": track.state.astype(str),
-                    "tracked_points": track.tracked_points,
-                    **_pose_frame("slam_", track.T_slam_C),
-                    **_pose_frame("s0_", T_S0),
-                    "bridged": bridged,
-                    **_bridged_quaternions(R_bridged, bridged),
-                }
+            # Scale: calibration baseline when available (and asked), else kinematics.
+            calib = cam.calibration
+            use_calib = (
+                params.scale in ("auto", "calibration") and calib is not None and calib.baseline_m is not None
             )
-        )
-        timings[f"slam_{cam.name}_s"] = time.perf_counter() - t_cam
+            if params.scale == "calibration" and not use_calib:
+                raise TrialError(
+                    f"{trial.yaml_path}: estimate.scale is 'calibration' but cameras[{ci}] has no "
+                    "calibration.baseline_m"
+                )
+            T_slam = track.T_slam_C.copy()
+            T_slam[~posed] = np.nan
+            if use_calib and params.scale == "auto":
+                assert calib is not None
+                # The baseline is the metric length of the whole move; when SLAM initialises part-way
+                # through it, the SLAM length of the tracked part cannot be compared with it.
+                tracked_move = np.flatnonzero(posed[calib.first_frame : calib.last_frame + 1])
+                first_ok = calib.first_frame + int(tracked_move[0]) if tracked_move.size else None
+                if first_ok is None or first_ok > calib.first_frame + params.calibration_slack_frames:
+                    use_calib = False
+                    warnings.append(
+                        f"camera {cam.name}: SLAM tracked the calibration move only from frame {first_ok} "
+                        f"(move {calib.first_frame}..{calib.last_frame}); scale from the kinematics instead"
+                    )
+            if use_calib:
+                assert calib is not None and calib.baseline_m is not None
+                scale, diag = align.scale_from_baseline(
+                    T_slam,
+                    calib.first_frame,
+                    calib.last_frame,
+                    calib.baseline_m,
+                    window=params.calibration_window,
+                )
+                source = "calibration"
+                implausible = _implausible_move(diag)
+                if implausible and params.scale == "auto":
+                    warnings.append(
+                        f"camera {cam.name}: in SLAM the calibration move {implausible}; "
+                        "scale from the kinematics instead"
+                    )
+                    use_calib = False
+            if not use_calib:
+                q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), params.lambda_R)
+                scale, diag = align.scale_from_kinematics(
+                    T_slam, robot, ci, tie, q_proximal=q_prox, lambda_R=params.lambda_R
+                )
+                source = "kinematics"
+                if diag.get("at_bound"):
+                    warnings.append(
+                        f"camera {cam.name}: the kinematic scale {scale:.3g} lies on its search bound: "
+                        "the trajectory does not constrain it (too little bending, or SLAM translation "
+                        "inconsistent with the PCC model); treat this camera's translation as unreliable"
+                    )
+            T_S0_C0 = align.initial_camera_pose(robot, ci)
+            bridge = params.bridge_lost and not (track.state[t0:] == "ok").all()
+            relative: FloatArray | None = None
+            vo_info: dict[str, Any] = {}
+            T_tie = T_S0_C0
+            if vo_job is not None and not bridge:
+                vo_job.cancel()
+            if bridge:
+                t_vo = time.perf_counter()
+                if vo_job is not None:
+                    relative, vo_info = vo_job.result()
+                else:
+                    relative, vo_info = _odometry(files.video, size, intr, len(track), t0, params)
+                    vo_info["alongside"] = False
+                timings[f"bridge_{cam.name}_s"] = time.perf_counter() - t_vo
+                late = _late_tie_pose(robot, ci, relative, t0, tie) if tie != t0 else None
+                if late is not None:
+                    T_tie = late
+                    warnings.append(
+                        f"camera {cam.name}: S0 tied at frame {tie} to the pose the rotation odometry gives "
+                        "there (chained from the straight start at t0)"
+                    )
+            T_S0 = align.slam_to_s0(T_slam, T_tie, scale, tie)
+            T_meas = T_S0
+            bridged = np.zeros(len(track), dtype=bool)
+            R_bridged = np.full((len(track), 3, 3), np.nan)
+            if bridge:
+                assert relative is not None
+                t_vo = time.perf_counter()
+                R_bridged, bridged, rejected, more = _bridge(relative, T_S0, track.state, posed, t0, T_S0_C0)
+                vo_info.update(more)
+                T_meas = T_S0.copy()
+                T_meas[rejected] = np.nan
+                T_meas[bridged] = _rotation_only(R_bridged[bridged])  # the projection fits these on rotation
+                timings[f"bridge_{cam.name}_s"] += time.perf_counter() - t_vo
+                vo_info["time_s"] = round(timings[f"bridge_{cam.name}_s"], 3)
+            s0_poses[cam.name] = (fdf["frame"].to_numpy(), fdf["t_ns"].to_numpy(), T_meas)
+            traj = slice(t0, None)
+            # Frames the backend skipped (its ``stride``) and filled in between two tracked ones.
+            stride = int(dict(track.info).get("stride", {}).get("stride", 1))
+            interpolated = posed & ((track.frame - t0) % stride != 0)
+            cam_info[cam.name] = {
+                "backend": params.backend,
+                "segment": cam.segment,
+                "tracked_fraction": float(np.mean(track.state[traj] == "ok")),
+                "tracked_fraction_all_frames": track.tracked_fraction,
+                "posed_fraction": float(np.mean(posed[traj])),
+                "stride": stride,
+                "interpolated_fraction": float(np.mean(interpolated[traj])),
+                "tracked_fraction_fed": float(
+                    np.mean(track.state[traj][(track.frame[traj] - t0) % stride == 0] == "ok")
+                ),
+                "bridged_fraction": float(np.mean(bridged[traj])),
+                "covered_fraction": float(np.mean((posed | bridged)[traj])),
+                "rotation_odometry": json_safe(vo_info),
+                "frames_total": len(track),
+                "trajectory_start_frame": t0,
+                "tie_frame": tie,
+                "scale": float(scale),
+                "scale_source": source,
+                "scale_diagnostics": json_safe(diag),
+                "states": {
+                    str(k): int(v) for k, v in zip(*np.unique(track.state, return_counts=True), strict=True)
+                },
+                "maps": sorted({int(m) for m in track.map_id if m >= 0}),
+                "backend_info": json_safe(dict(track.info)),
+                "intrinsics": str(files.intrinsics.name),
+            }
+            slam_rows.append(
+                pd.DataFrame(
+                    {
+                        "backend": params.backend,
+                        "run": int(track.info.get("kept_run", 0)) if isinstance(track.info, dict) else 0,
+                        "camera": cam.name,
+                        "frame": track.frame,
+                        "t_ns": fdf["t_ns"].to_numpy(),
+                        "state": track.state.astype(str),
+                        "tracked_points": track.tracked_points,
+                        **_pose_frame("slam_", track.T_slam_C),
+                        **_pose_frame("s0_", T_S0),
+                        "bridged": bridged,
+                        **_bridged_quaternions(R_bridged, bridged),
+                    }
+                )
+            )
+            timings[f"slam_{cam.name}_s"] = time.perf_counter() - t_cam
 
     # Projection over the trajectory frames of the reference camera (the first camera's clock).
     t_proj = time.perf_counter()
