@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from softpipe.errors import ArgumentError
 from softpipe.geometry import rotation_angle
-from softpipe.slam.rotation import bridge_rotations, kabsch_rotation, relative_rotations
+from softpipe.slam.rotation import bridge_rotations, fill_short_gaps, kabsch_rotation, relative_rotations
 
 W, H = 320, 240
 K = np.array([[260.0, 0.0, 160.0], [0.0, 260.0, 120.0], [0.0, 0.0, 1.0]])
@@ -65,6 +65,35 @@ def test_relative_rotations_match_the_warps() -> None:
     # Sub-pixel tracking at f = 260 px: well below a milliradian per pair.
     assert err.max() < 1e-3
     assert np.nanmax(rel.residual_rad[1:]) < 2e-3
+
+
+def test_a_turn_faster_than_the_pyramid_reaches_is_tracked_from_the_last_rotation() -> None:
+    # Speeding up from 0.05 to 0.36 rad a frame (13 to 94 px of image motion at f = 260 px):
+    # KLT started from zero motion loses the fast pairs; started where the last measured rotation
+    # carries the corners, it measures them.
+    rates = [0.05, 0.12, 0.2, 0.28, 0.36]
+    axis = np.array([0.0, 1.0, 0.2]) / np.linalg.norm([0.0, 1.0, 0.2])
+    R_seq = Rotation.from_rotvec(np.outer(np.r_[0.0, np.cumsum(rates)], axis)).as_matrix()
+    rel = relative_rotations([view(texture(), R) for R in R_seq], K, np.zeros(5))
+    assert rel.measured[1:].all()
+    assert rel.predicted is not None and rel.predicted[1:].tolist() == [False, False, True, True, True]
+    truth = np.einsum("nij,nkj->nik", R_seq[1:], R_seq[:-1])
+    assert rotation_angle(np.einsum("nji,njk->nik", rel.R[1:], truth)).max() < 2e-3
+
+
+def test_short_runs_of_unmeasured_pairs_are_filled_from_their_neighbours() -> None:
+    # Turning about one axis with a steadily growing rate: the geodesic interpolation of the pairs
+    # around a gap is the true rotation of the pairs inside it.
+    axis = np.array([0.3, -0.5, 0.81]) / np.linalg.norm([0.3, -0.5, 0.81])
+    truth = Rotation.from_rotvec(np.outer(0.01 + 0.002 * np.arange(12), axis)).as_matrix()
+    rel = truth.copy()
+    rel[0] = np.nan  # no pair before the first frame
+    rel[[3, 6, 7, 9, 10, 11]] = np.nan  # gaps of 1 and 2 pairs, and 3 at the end
+    filled_R, filled = fill_short_gaps(rel)
+    assert np.flatnonzero(filled).tolist() == [3, 6, 7]
+    np.testing.assert_allclose(filled_R[[3, 6, 7]], truth[[3, 6, 7]], atol=1e-12)
+    assert np.isnan(filled_R[[0, 9, 10, 11]]).all()
+    assert not fill_short_gaps(rel, max_gap=1)[1][[6, 7]].any()  # a gap longer than allowed stays
 
 
 def test_unmatched_pair_is_left_unmeasured() -> None:

@@ -38,7 +38,13 @@ from softpipe.errors import ArgumentError
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["RelativeRotations", "bridge_rotations", "kabsch_rotation", "relative_rotations"]
+__all__ = [
+    "RelativeRotations",
+    "bridge_rotations",
+    "fill_short_gaps",
+    "kabsch_rotation",
+    "relative_rotations",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -49,11 +55,14 @@ class RelativeRotations:
       pairs that could not be measured are NaN.
     - ``inliers`` (N,) int: feature pairs the rotation was fitted to (0 where unmeasured).
     - ``residual_rad`` (N,) float: RMS angle between the fitted and the observed bearings.
+    - ``predicted`` (N,) bool: pairs measured only on a second try, with the tracker started where
+      the last measured rotation carries the corners (a turn faster than the image pyramid reaches).
     """
 
     R: FloatArray
     inliers: NDArray[np.int64]
     residual_rad: FloatArray
+    predicted: NDArray[np.bool_] | None = None
 
     @property
     def measured(self) -> NDArray[np.bool_]:
@@ -78,6 +87,65 @@ def _bearings(pts: FloatArray, K: FloatArray, dist: FloatArray, model: str) -> F
     xy = norm.reshape(-1, 2)
     b = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
     return np.asarray(b / np.linalg.norm(b, axis=1, keepdims=True))
+
+
+def _predict(
+    pts: FloatArray, R: FloatArray, K: FloatArray, dist: FloatArray, model: str
+) -> NDArray[np.float32] | None:
+    """Pixels (m, 1, 2) where the rotation ``R`` (bearings of one frame to the next) takes ``pts``
+    (m, 2); None when a point would leave the half-space in front of the camera."""
+    b = _bearings(pts, K, dist, model) @ R.T
+    if np.any(b[:, 2] <= 1e-6):
+        return None
+    obj = b.reshape(-1, 1, 3)
+    zero = np.zeros(3)
+    if model == "equidistant":
+        px, _ = cv2.fisheye.projectPoints(obj, zero, zero, K, dist[:4])
+    else:
+        px, _ = cv2.projectPoints(obj, zero, zero, K, dist)
+    return np.ascontiguousarray(px.reshape(-1, 1, 2), dtype=np.float32)
+
+
+def _pair_rotation(
+    prev: NDArray[np.uint8],
+    img: NDArray[np.uint8],
+    p0: NDArray[np.float32],
+    guess: NDArray[np.float32] | None,
+    K: FloatArray,
+    dist: FloatArray,
+    model: str,
+    lk: dict[str, object],
+    f: float,
+    fb_max_px: float,
+    ransac_px: float,
+    min_inliers: int,
+) -> tuple[FloatArray, int, float]:
+    """``(R, inliers, residual)`` of one frame pair from corners ``p0`` of ``prev`` (NaN, 0, NaN
+    when fewer than ``min_inliers`` consistent tracks), KLT started at ``guess`` when given."""
+    nan3 = np.full((3, 3), np.nan)
+    if guess is None:
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, p0, None, **lk)  # type: ignore[call-overload]
+        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(img, prev, p1, None, **lk)  # type: ignore[call-overload]
+    else:
+        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, p0, guess.copy(), flags=flags, **lk)  # type: ignore[call-overload]
+        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(img, prev, p1, p0.copy(), flags=flags, **lk)  # type: ignore[call-overload]
+    ok = (st.reshape(-1) == 1) & (st_b.reshape(-1) == 1)
+    ok &= np.linalg.norm((pb - p0).reshape(-1, 2), axis=1) < fb_max_px
+    if int(ok.sum()) < min_inliers:
+        return nan3, 0, np.nan
+    a = _bearings(p0.reshape(-1, 2)[ok], K, dist, model)
+    b = _bearings(p1.reshape(-1, 2)[ok], K, dist, model)
+    # The homography of normalised points is the rotation when translation is negligible;
+    # RANSAC on it sorts out the mistracked corners and the moving or near-parallax ones.
+    _, mask = cv2.findHomography(a[:, :2] / a[:, 2:], b[:, :2] / b[:, 2:], cv2.RANSAC, ransac_px / f)
+    keep = mask.reshape(-1).astype(bool) if mask is not None else np.zeros(len(a), bool)
+    if int(keep.sum()) < min_inliers:
+        return nan3, 0, np.nan
+    R = kabsch_rotation(a[keep], b[keep])
+    err = np.einsum("ij,ij->i", b[keep], a[keep] @ R.T)
+    res = float(np.sqrt(np.mean(np.arccos(np.clip(err, -1.0, 1.0)) ** 2)))
+    return R, int(keep.sum()), res
 
 
 def relative_rotations(
@@ -108,6 +176,8 @@ def relative_rotations(
     residuals: list[float] = []
     nan3 = np.full((3, 3), np.nan)
     prev: NDArray[np.uint8] | None = None
+    last: FloatArray | None = None  # the last measured rotation
+    predicted: list[bool] = []
     lk = {
         "winSize": (21, 21),
         "maxLevel": 3,
@@ -121,29 +191,28 @@ def relative_rotations(
             Rs.append(nan3)
             inliers.append(0)
             residuals.append(np.nan)
+            predicted.append(False)
             prev = img
             continue
-        R, n_in, res = nan3, 0, np.nan
-        p0 = cv2.goodFeaturesToTrack(prev, maxCorners=max_corners, qualityLevel=0.01, minDistance=8)
-        if p0 is not None and len(p0) >= min_inliers:
-            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, p0, None, **lk)  # type: ignore[call-overload]
-            pb, st_b, _ = cv2.calcOpticalFlowPyrLK(img, prev, p1, None, **lk)  # type: ignore[call-overload]
-            ok = (st.reshape(-1) == 1) & (st_b.reshape(-1) == 1)
-            ok &= np.linalg.norm((pb - p0).reshape(-1, 2), axis=1) < fb_max_px
-            if int(ok.sum()) >= min_inliers:
-                a = _bearings(p0.reshape(-1, 2)[ok], K, dist, model)
-                b = _bearings(p1.reshape(-1, 2)[ok], K, dist, model)
-                # The homography of normalised points is the rotation when translation is negligible;
-                # RANSAC on it sorts out the mistracked corners and the moving or near-parallax ones.
-                _, mask = cv2.findHomography(
-                    a[:, :2] / a[:, 2:], b[:, :2] / b[:, 2:], cv2.RANSAC, ransac_px / f
-                )
-                keep = mask.reshape(-1).astype(bool) if mask is not None else np.zeros(len(a), bool)
-                if int(keep.sum()) >= min_inliers:
-                    R = kabsch_rotation(a[keep], b[keep])
-                    err = np.einsum("ij,ij->i", b[keep], a[keep] @ R.T)
-                    res = float(np.sqrt(np.mean(np.arccos(np.clip(err, -1.0, 1.0)) ** 2)))
-                    n_in = int(keep.sum())
+        R, n_in, res, second = nan3, 0, np.nan, False
+        corners = cv2.goodFeaturesToTrack(prev, maxCorners=max_corners, qualityLevel=0.01, minDistance=8)
+        if corners is not None and len(corners) >= min_inliers:
+            p0 = np.ascontiguousarray(corners, dtype=np.float32)
+            R, n_in, res = _pair_rotation(
+                prev, img, p0, None, K, dist, model, lk, f, fb_max_px, ransac_px, min_inliers
+            )
+            if n_in == 0 and last is not None:
+                # A fast turn moves the image further than the pyramid reaches (KLT starts from zero
+                # motion): start it where the last measured rotation would carry the corners.
+                guess = _predict(p0.reshape(-1, 2).astype(np.float64), last, K, dist, model)
+                if guess is not None:
+                    R, n_in, res = _pair_rotation(
+                        prev, img, p0, guess, K, dist, model, lk, f, fb_max_px, ransac_px, min_inliers
+                    )
+                    second = n_in > 0
+        if n_in:
+            last = R
+        predicted.append(second)
         Rs.append(R)
         inliers.append(n_in)
         residuals.append(res)
@@ -152,7 +221,29 @@ def relative_rotations(
         R=np.array(Rs, dtype=np.float64).reshape(-1, 3, 3),
         inliers=np.array(inliers, dtype=np.int64),
         residual_rad=np.array(residuals, dtype=np.float64),
+        predicted=np.array(predicted, dtype=bool),
     )
+
+
+def fill_short_gaps(relative: FloatArray, max_gap: int = 2) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Frame pairs that could not be measured, up to ``max_gap`` in a row between measured ones,
+    filled by the geodesic interpolation of the measured rotations on either side (the camera turns
+    smoothly over a few frames; a blurred or featureless frame should not cut the chain).
+
+    ``relative`` (N, 3, 3) as :attr:`RelativeRotations.R`; returns the filled copy and the mask of
+    filled pairs. Pairs before the first or after the last measured one stay NaN.
+    """
+    R = np.array(relative, dtype=np.float64, copy=True)
+    ok: NDArray[np.bool_] = np.all(np.isfinite(R), axis=(1, 2))
+    filled = np.zeros(len(R), dtype=bool)
+    at = np.flatnonzero(ok)
+    for a, b in zip(at[:-1].tolist(), at[1:].tolist(), strict=True):
+        gap = b - a - 1
+        if 0 < gap <= max_gap:
+            slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([R[a], R[b]])))
+            R[a + 1 : b] = slerp(np.arange(1, gap + 1) / (gap + 1)).as_matrix()
+            filled[a + 1 : b] = True
+    return R, filled
 
 
 def bridge_rotations(R_anchor: FloatArray, relative: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:

@@ -364,7 +364,7 @@ def _odometry(
     """Rotation-only odometry over the trajectory: (N, 3, 3) ``R_{C_k C_{k-1}}`` (NaN up to t0)."""
     import itertools
 
-    from softpipe.slam.rotation import relative_rotations
+    from softpipe.slam.rotation import fill_short_gaps, relative_rotations
 
     images = (img for _, img in itertools.islice(_frames(video, size), t0, None))
     rel = relative_rotations(
@@ -378,11 +378,14 @@ def _odometry(
     if len(rel.R) != n - t0:
         raise SlamError(f"{video}: decoded {len(rel.R) + t0} frames for rotation odometry, the index has {n}")
     relative = np.full((n, 3, 3), np.nan)
-    relative[t0 + 1 :] = rel.R[1:]
+    filled_R, filled = fill_short_gaps(rel.R)
+    relative[t0 + 1 :] = filled_R[1:]
     measured = rel.measured[1:]
     info = {
         "pairs": len(measured),
         "pairs_measured": int(measured.sum()),
+        "pairs_filled": int(filled[1:].sum()),
+        "pairs_measured_from_prediction": int(rel.predicted[1:].sum()) if rel.predicted is not None else 0,
         "median_inliers": float(np.median(rel.inliers[1:][measured])) if measured.any() else 0.0,
         "median_residual_rad": float(np.nanmedian(rel.residual_rad[1:])) if measured.any() else None,
     }
