@@ -162,7 +162,9 @@ def test_rotation_odometry_run_alongside_gives_the_same_rotations(tiny_raw: Path
     intr = read_intrinsics(trial / "intrinsics.yaml")
     args = (trial / "tip.mp4", None, intr, 90, 30, EstimateParams())
     with _AlongsideOdometry(args) as job:
-        relative, info = job.result()
+        done = job.result(wait_s=120.0)
+    assert done is not None
+    relative, info = done
     here, here_info = _odometry(*args)
     assert info["alongside"] is True and info["odometry_s"] > 0
     assert info["pairs_measured"] == here_info["pairs_measured"] == 59
@@ -170,7 +172,9 @@ def test_rotation_odometry_run_alongside_gives_the_same_rotations(tiny_raw: Path
     assert rotation_angle(np.einsum("nji,njk->nik", relative[31:], here[31:])).max() < 1e-6
 
     with pytest.raises(SlamError, match="decoded 90 frames for rotation odometry, the index has 95"):
-        _AlongsideOdometry((*args[:3], 95, 30, args[5])).result()
+        _AlongsideOdometry((*args[:3], 95, 30, args[5])).result(wait_s=120.0)
+    job = _AlongsideOdometry(args)
+    assert job.result(wait_s=0.0) is None  # not done yet: the caller measures in-process
     job = _AlongsideOdometry(args)
     job.cancel()  # stopped before it is done: no result, no process left
     assert not job._child.is_alive()

@@ -413,10 +413,11 @@ def _odometry_child(conn: Any, args: tuple[Any, ...]) -> None:
 class _AlongsideOdometry:
     """:func:`_odometry` run in a child process at nice 19 while the camera's SLAM runs.
 
-    Paced SLAM leaves a core mostly idle; a nice-19 process gets that time and little else (an
-    unprivileged process cannot raise its priority again, so what is left after SLAM runs at
-    nice 19 too, on an otherwise idle machine). ``result()`` waits for it and raises its error;
-    ``cancel()`` (also on leaving the ``with`` block) stops it.
+    Paced SLAM leaves a core mostly idle; a nice-19 process gets that time and little else. An
+    unprivileged process cannot raise its priority again, and on a machine busy with other work a
+    nice-19 process hardly runs: ``result(wait_s)`` gives None when it is not done within
+    ``wait_s`` after SLAM (the caller then measures in-process, at normal priority) and raises the
+    child's error; ``cancel()`` (also on leaving the ``with`` block) stops it.
     """
 
     def __init__(self, args: tuple[Any, ...]) -> None:
@@ -429,8 +430,10 @@ class _AlongsideOdometry:
         send.close()
         self._video = args[0]
 
-    def result(self) -> tuple[FloatArray, dict[str, Any]]:
+    def result(self, wait_s: float = 1.0) -> tuple[FloatArray, dict[str, Any]] | None:
         try:
+            if not self._receive.poll(wait_s):
+                return None
             kind, payload = self._receive.recv()
         except EOFError:  # the child ended without sending
             self._child.join(10.0)
@@ -691,9 +694,10 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 vo_job.cancel()
             if bridge:
                 t_vo = time.perf_counter()
-                if vo_job is not None:
-                    relative, vo_info = vo_job.result()
-                else:
+                done = vo_job.result() if vo_job is not None else None
+                if done is not None:
+                    relative, vo_info = done
+                else:  # not started beside SLAM, or not done (a busy machine starves nice 19)
                     relative, vo_info = _odometry(files.video, size, intr, len(track), t0, params)
                     vo_info["alongside"] = False
                 timings[f"bridge_{cam.name}_s"] = time.perf_counter() - t_vo
