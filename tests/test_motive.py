@@ -231,13 +231,17 @@ def rechunked(table: pa.Table, aligned: bool) -> pa.Table:
     return pa.table(columns, names=table.column_names)
 
 
+@pytest.mark.parametrize("check_rows", [None, 10])
 @pytest.mark.parametrize("aligned", [True, False])
 @pytest.mark.parametrize("rotation_type", ["Quaternion", "ZYX"])
 def test_row_blocks_match_an_independent_reading(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rotation_type: str, aligned: bool
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rotation_type: str, aligned: bool, check_rows: int | None
 ) -> None:
+    """7-row chunks checked all at once (None) or in runs of >= 10 rows (two chunks at a time)."""
     from softpipe.sources import motive
 
+    if check_rows is not None:
+        monkeypatch.setattr(motive, "_CHECK_ROWS", check_rows)
     bodies = {"a": make_body("a", seed=3), "b": make_body("b", seed=4)}
     path = write_motive_csv(tmp_path / "t.csv", bodies, length_unit="mm", rotation_type=rotation_type)
     whole = read_motive_csv(path)

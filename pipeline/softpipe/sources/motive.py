@@ -428,15 +428,20 @@ class _PoseBlock(NamedTuple):
     bad_norm: float  # |q| of that row (NaN when a cell is not finite)
 
 
+#: Rows checked and normalised at a time (a few MB of pose block: cache-sized, and few enough calls).
+_CHECK_ROWS = 32768
+
+
 def _rigid_pose(table: pa.Table, asset: _Asset, rotation_type: str, scale: float) -> _PoseBlock:
     """The pose block of one rigid body, with what is needed to report its bad rows.
 
     Positions are scaled to metres; quaternions are divided by ``+-|q|`` (unit length, ``qw >= 0``)
     after |q| is checked to be within 1e-3 of 1; rows with an empty pose cell are NaN. For Euler
-    exports the rotation part is NaN here and left to the caller. Works chunk by chunk on views of
-    pyarrow's buffers (no library call does this): converting each column to a NaN-filled array
-    and then testing it for NaN streams every value through memory twice more, which was a third
-    of the reader's post-parse time on a 5-body, 400,000-row export.
+    exports the rotation part is NaN here and left to the caller. The values are copied chunk by
+    chunk from views of pyarrow's buffers, then checked and normalised in runs of about
+    ``_CHECK_ROWS`` rows (no library call does this): converting each column to a NaN-filled array
+    and then testing it for NaN streams every value through memory twice more, and checking each
+    of pyarrow's chunks (a few thousand rows) on its own spent most of the time in call overhead.
     """
     quaternion = rotation_type == "Quaternion"
     names = [f"c{asset.columns[('Position', ax)]}" for ax in "XYZ"]
@@ -446,26 +451,29 @@ def _rigid_pose(table: pa.Table, asset: _Asset, rotation_type: str, scale: float
         columns = [pa.chunked_array([col.combine_chunks()]) for col in columns]
     n = table.num_rows
     pose = np.empty((n, 7))
-    if not quaternion:
-        pose[:, 3:] = np.nan
     present = np.ones(n, dtype=np.bool_)
     partial = 0
-    bad_row: int | None = None
-    bad_norm = math.nan
-    work = np.empty(0)
-    lo = 0
-    for k in range(columns[0].num_chunks):
+    bad: list[tuple[int, float]] = []
+    lo = seg = 0
+    any_empty = False  # an empty cell in the current run of rows
+    n_chunks = columns[0].num_chunks
+    for k in range(n_chunks):
         pieces = [_chunk_values(col.chunk(k)) for col in columns]
-        m = len(pieces[0][0])
-        hi = lo + m
+        hi = lo + len(pieces[0][0])
         block = pose[lo:hi]
         for c, (values, _) in enumerate(pieces[:3]):
             np.multiply(values, scale, out=block[:, c])
-        here = present[lo:hi]
+        # Euler angles go through columns 3-5 to be checked with the positions, then are blanked.
+        for c, (values, _) in enumerate(pieces[3:], start=3):
+            block[:, c] = values
+        if not quaternion:
+            block[:, 6] = 0.0
         masks = [ok for _, ok in pieces if ok is not None]
-        for ok in masks:
-            here &= ok
         if masks:
+            any_empty = True
+            here = present[lo:hi]
+            for ok in masks:
+                here &= ok
             if len(masks) == len(pieces):
                 any_cell = masks[0].copy()
                 for ok in masks[1:]:
@@ -473,41 +481,57 @@ def _rigid_pose(table: pa.Table, asset: _Asset, rotation_type: str, scale: float
                 partial += int(np.count_nonzero(any_cell & ~here))
             else:  # a column without empty cells fills every row
                 partial += int(np.count_nonzero(~here))
-        if work.size < m:
-            work = np.empty(m)
-        check = work[:m]
-        if quaternion:
-            for c, (values, _) in enumerate(pieces[3:], start=3):
-                block[:, c] = values
-            quat = block[:, 3:]
-            np.einsum("ij,ij->i", quat, quat, out=check)
-            np.sqrt(check, out=check)
-            np.copysign(check, quat[:, 0], out=check)  # divide by -|q| where qw < 0: qw >= 0 afterwards
-            with np.errstate(invalid="ignore", divide="ignore"):  # empty cells: blanked below
-                np.divide(quat, check[:, None], out=quat)
-            np.abs(check, out=check)
-            check -= 1.0  # |q| - 1
-        else:
-            check[:] = 0.0
-        # The sum of a chunk's cells is finite when none of them is inf (an empty cell is a null,
-        # not a NaN): only then can the row-wise test be skipped. It makes check NaN where a cell is
-        # not finite, as inf * 0 and inf - inf are NaN.
-        with np.errstate(invalid="ignore", over="ignore"):
-            if not all(math.isfinite(float(np.add.reduce(values))) for values, _ in pieces):
-                for values, _ in pieces[3:]:
-                    check += values * 0.0
-                check += np.einsum("ij->i", block[:, :3]) * 0.0
-        if bad_row is None:
-            with np.errstate(invalid="ignore"):
-                off = ~(np.abs(check) <= 1e-3)  # also True where check is NaN
-            off &= here
-            if np.any(off):
-                i = int(np.flatnonzero(off)[0])
-                bad_row, bad_norm = lo + i, float(check[i] + 1.0) if quaternion else math.nan
-        if masks:
-            block[~here] = np.nan
         lo = hi
+        if lo - seg >= _CHECK_ROWS or k == n_chunks - 1:
+            if not bad:
+                bad = _check_rows(pose[seg:lo], present[seg:lo], quaternion, seg)
+            elif quaternion:
+                _check_rows(pose[seg:lo], present[seg:lo], quaternion, seg)  # normalise only
+            if any_empty:
+                pose[seg:lo][~present[seg:lo]] = np.nan
+            if not quaternion:
+                pose[seg:lo, 3:] = np.nan
+            seg, any_empty = lo, False
+    bad_row, bad_norm = bad[0] if bad else (None, math.nan)
     return _PoseBlock(pose, present, partial, bad_row, bad_norm)
+
+
+def _check_rows(
+    block: NDArray[np.float64], here: NDArray[np.bool_], quaternion: bool, offset: int
+) -> list[tuple[int, float]]:
+    """Normalise the quaternions of ``block`` (m, 7) in place and find its first bad present row.
+
+    Returns ``[(offset + row, |q| or NaN)]`` for the first row in ``here`` with a non-unit
+    quaternion or a non-finite cell, or ``[]``. The values under empty cells are whatever the
+    buffers hold: only rows in ``here`` count.
+    """
+    m = len(block)
+    # The sum of the block is finite when no cell is inf or NaN: only then can the row-wise test
+    # be skipped. Otherwise each row's sum times 0 is NaN exactly where one of its cells is.
+    with np.errstate(invalid="ignore", over="ignore"):
+        nonfinite = (
+            None if math.isfinite(float(np.add.reduce(block, axis=None))) else np.einsum("ij->i", block) * 0.0
+        )
+    if quaternion:
+        quat = block[:, 3:]
+        check = np.einsum("ij,ij->i", quat, quat)
+        np.sqrt(check, out=check)
+        np.copysign(check, quat[:, 0], out=check)  # divide by -|q| where qw < 0: qw >= 0 afterwards
+        with np.errstate(invalid="ignore", divide="ignore"):  # empty cells: blanked by the caller
+            np.divide(quat, check[:, None], out=quat)
+        np.abs(check, out=check)
+        check -= 1.0  # |q| - 1
+    else:
+        check = np.zeros(m)
+    if nonfinite is not None:
+        check += nonfinite
+    with np.errstate(invalid="ignore"):
+        off = ~(np.abs(check) <= 1e-3)  # also True where check is NaN
+    off &= here
+    if not np.any(off):
+        return []
+    i = int(np.flatnonzero(off)[0])
+    return [(offset + i, float(check[i] + 1.0) if quaternion else math.nan)]
 
 
 def _infer_unit_from_table(
