@@ -231,9 +231,6 @@ def strided(
             yield int(i), img
 
 
-_STATE_RANK = {"ok": 0, "recently_lost": 1}
-
-
 def fill_skipped(
     fed: CameraTrack, every: NDArray[np.int64], info: dict[str, Any], stride: int
 ) -> CameraTrack:
@@ -283,8 +280,8 @@ def fill_skipped(
             rows = skipped[both][ok]
             a, b = prev[both][ok], nxt[both][ok]
             T[rows] = transform_from_pose7(pose[ok])
-            worse = np.maximum([_STATE_RANK[s] for s in fed.state[a]], [_STATE_RANK[s] for s in fed.state[b]])
-            state[rows] = np.where(worse == 0, "ok", "recently_lost")
+            both_ok = (fed.state[a] == "ok") & (fed.state[b] == "ok")
+            state[rows] = np.where(both_ok, "ok", "recently_lost")
             points[rows] = np.minimum(fed.tracked_points[a], fed.tracked_points[b])
             map_id[rows] = fed.map_id[a]
             interpolated[rows] = True

@@ -179,10 +179,10 @@ def _track_in_child(
     return get_backend(backend).run(_frames(Path(video), size), intrinsics, backend_params)
 
 
-def _child_main(conn: Any, args: tuple[Any, ...]) -> None:
-    """Body of the SLAM child process: run one camera's backend, send back the track or the error."""
+def _send_result(conn: Any, work: Any) -> None:
+    """In a child process: run ``work()`` and send ``("ok", result)`` or ``("error", exception)``."""
     try:
-        result: tuple[str, Any] = ("ok", _track_in_child(*args))
+        result: tuple[str, Any] = ("ok", work())
     except BaseException as err:  # sent to the parent, which raises it there
         result = ("error", err)
     try:
@@ -191,6 +191,11 @@ def _child_main(conn: Any, args: tuple[Any, ...]) -> None:
         conn.send(("error", SlamError(f"{type(result[1]).__name__}: {result[1]} ({err})")))
     finally:
         conn.close()
+
+
+def _child_main(conn: Any, args: tuple[Any, ...]) -> None:
+    """Body of the SLAM child process: run one camera's backend, send back the track or the error."""
+    _send_result(conn, lambda: _track_in_child(*args))
 
 
 def _run_backend(
@@ -396,18 +401,15 @@ def _odometry_child(conn: Any, args: tuple[Any, ...]) -> None:
     """Body of the alongside odometry's child process: :func:`_odometry` at the lowest priority."""
     with contextlib.suppress(OSError):
         os.nice(19)  # only the CPU time SLAM leaves idle
-    try:
+
+    def work() -> tuple[FloatArray, dict[str, Any]]:
         t0 = time.perf_counter()
         relative, info = _odometry(*args)
         info["alongside"] = True
         info["odometry_s"] = round(time.perf_counter() - t0, 3)
-        result: tuple[str, Any] = ("ok", (relative, info))
-    except BaseException as err:  # sent to the parent, which raises it there
-        result = ("error", err)
-    try:
-        conn.send(result)
-    finally:
-        conn.close()
+        return relative, info
+
+    _send_result(conn, work)
 
 
 class _AlongsideOdometry:
