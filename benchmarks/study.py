@@ -175,6 +175,8 @@ def trial_records(
             rec["sync_offset_s"] = _num((ingest.get("sync") or {}).get("offset_s"))
             rec["warnings"] = list(est.get("warnings") or [])
             rec["estimate_s"] = _num((est.get("timings_s") or {}).get("total"))
+            runs = ((ecam.get("backend_info") or {}).get("runs") or {}) if ecam else {}
+            rec["slam_runs"] = runs.get("count")  # ORB-SLAM3: runs + retries (None: other backends)
             records.append(rec)
     return records, rows
 

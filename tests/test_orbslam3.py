@@ -244,10 +244,85 @@ def test_runs_keep_the_run_with_most_ok_frames(monkeypatch: pytest.MonkeyPatch) 
     tracks = iter([_assemble([0, -1, -1, -1], 0), _assemble([0, 0, 0, -1], 0), _assemble([0, 0, -1, -1], 0)])
     monkeypatch.setattr(O.OrbSlam3Backend, "_run_once", lambda *a, **k: next(tracks))
     frames = [(i, np.zeros((240, 320), np.uint8)) for i in range(4)]
-    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"runs": 3})
+    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"runs": 3, "retries": 0})
     assert tr.info["runs"]["chosen"] == 1 and tr.state.tolist() == ["ok", "ok", "ok", "lost"]
     assert tr.info["runs"]["tracked_fraction"] == [0.25, 0.75, 0.5]
     assert tr.info["runs"]["tracked_fraction_spread"] == 0.5
+
+
+def _fake_runs(monkeypatch: pytest.MonkeyPatch, segments: list[list[int]]) -> list[dict[str, object]]:
+    """Make ``_run_once`` return the tracks of ``segments`` in turn; returns what each call got."""
+    calls: list[dict[str, object]] = []
+    tracks = iter([_assemble(seg, 2) for seg in segments])
+
+    def run_once(self: object, frames: object, w: int, h: int, text: str, p: dict, most: object = None) -> object:
+        fed = [i for i, _ in frames]  # type: ignore[attr-defined]
+        calls.append({"fed": fed, "n_features": p["n_features"], "text": text, "most_misses": most})
+        return next(tracks)
+
+    monkeypatch.setattr(O.OrbSlam3Backend, "_run_once", run_once)
+    return calls
+
+
+def test_a_lost_run_is_retried_with_other_features_until_one_tracks(monkeypatch: pytest.MonkeyPatch) -> None:
+    # 8 frames, trajectory from frame 2: run 1 tracks 3 of 6 (50 %), retry 1 tracks 6 of 6.
+    calls = _fake_runs(monkeypatch, [[0, 0, 0, 0, 0, -1, -1, -1], [-1, 0, 0, 0, 0, 0, 0, 0], [0] * 8])
+    frames = [(i, np.full((240, 320), i, np.uint8)) for i in range(8)]
+    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"trajectory_start": 2})
+    runs = tr.info["runs"]
+    assert runs["count"] == 2 and runs["chosen"] == 1 and runs["retries_used"] == 1  # 100 %: no 2nd retry
+    assert runs["tracked_fraction_from_start"] == [0.5, 1.0]
+    assert [c["n_features"] for c in calls] == [1000, 1250]
+    assert "ORBextractor.nFeatures: 1250" in str(calls[1]["text"])
+    # Every run is fed every frame (the retry replays the held ones); the retry may stop after 3 misses.
+    assert calls[0]["fed"] == calls[1]["fed"] == list(range(8))
+    assert calls[0]["most_misses"] is None and calls[1]["most_misses"] == 3
+    assert tr.state.tolist() == ["lost"] + ["ok"] * 7
+
+
+def test_retries_stop_at_their_count_and_keep_the_best(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = _fake_runs(monkeypatch, [[0, 0, 0, 0, -1, -1, -1, -1], [0] * 5 + [-1] * 3, [0] * 3 + [-1] * 5])
+    frames = [(i, np.zeros((240, 320), np.uint8)) for i in range(8)]
+    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"trajectory_start": 2, "n_features": 2000})
+    runs = tr.info["runs"]
+    assert runs["count"] == 3 and runs["chosen"] == 1 and runs["retries_used"] == 2
+    assert [c["n_features"] for c in calls] == [2000, 2500, 1600]
+    assert [c["most_misses"] for c in calls] == [None, 4, 3]  # the fewest misses so far
+
+
+def test_retries_off_or_a_video_too_long_to_hold_track_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    frames = [(i, np.zeros((240, 320), np.uint8)) for i in range(8)]
+    calls = _fake_runs(monkeypatch, [[0, 0, 0, 0, -1, -1, -1, -1]])
+    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"trajectory_start": 2, "retries": 0})
+    assert len(calls) == 1 and tr.info["runs"]["count"] == 1 and "note" not in tr.info["runs"]
+    calls = _fake_runs(monkeypatch, [[0, 0, 0, 0, -1, -1, -1, -1]])
+    # 8 frames of 76.8 kB do not fit in 0.5 MB: one run, and the note says why there was no retry.
+    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"trajectory_start": 2, "retry_memory_mb": 0.5})
+    assert len(calls) == 1 and "retry_memory_mb" in tr.info["runs"]["note"]
+    with pytest.raises(ArgumentError, match="retry_below"):
+        O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"retry_below": 1.5})
+
+
+def test_a_run_that_cannot_beat_the_best_stops_feeding() -> None:
+    # Blank frames never initialise: every frame is a miss, so with most_misses 2 the third miss
+    # is the last frame fed, and a run without the bound takes all of them.
+    frames = [(i, np.zeros((240, 320), np.uint8)) for i in range(12)]
+    p = O._check(O.check_params(O.NAME, {}, O.DEFAULTS))
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    text = O.settings_yaml(320, 240, K, np.zeros(4), p)
+    backend = O.OrbSlam3Backend()
+    stopped = backend._run_once(iter(frames), 320, 240, text, {**p, "pace_fps": 0.0}, 2)
+    assert len(stopped) == 3 and stopped.info["stopped_early"] is True
+    whole = backend._run_once(iter(frames), 320, 240, text, {**p, "pace_fps": 0.0})
+    assert len(whole) == 12 and whole.info["stopped_early"] is False
+    assert set(whole.state.tolist()) == {"not_initialized"}
+
+
+def test_retry_settings_alternate_more_and_fewer_features() -> None:
+    p = {**O.DEFAULTS, "n_features": 1000}
+    assert O._retry_settings(p, 0) is p
+    assert [O._retry_settings(p, j)["n_features"] for j in range(1, 6)] == [1250, 800, 1500, 650, 1250]
+    assert O._retry_settings({**p, "n_features": 100}, 4)["n_features"] == 100  # never below 100
 
 
 def _screw(frames: NDArray[np.int64]) -> NDArray[np.float64]:

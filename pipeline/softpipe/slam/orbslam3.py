@@ -90,7 +90,21 @@ DEFAULTS: dict[str, Any] = {
     # Track every stride-th frame from the trajectory start on (1: every frame); the frames between
     # two tracked ones get the SE(3) interpolation of their poses (see _fill_skipped).
     "stride": 1,
+    # Runs again (up to this many times) while the best run so far tracked fewer than retry_below of
+    # the fed frames from trajectory_start on; retry j extracts n_features * RETRY_FEATURE_FACTORS[j]
+    # features (on an idle machine the same settings repeat the same run). See _retry_settings.
+    "retries": 2,
+    "retry_below": 0.95,
+    # Frames held in memory for the retries (grayscale), at most this many MB; a longer video is
+    # tracked once and estimate.json says why.
+    "retry_memory_mb": 2048,
 }
+
+#: Retry j (1-based) extracts ``n_features * RETRY_FEATURE_FACTORS[j - 1]`` ORB features (then the
+#: factors repeat). Which features ORB-SLAM3 keeps decides which frame pair initialises the map and
+#: which keyframes follow: on paper-sim trials that lost the track with 1000 features, 800 or 1250
+#: initialised 60 frames earlier or held the track through the bend (docs/slam-backends.md).
+RETRY_FEATURE_FACTORS = (1.25, 0.8, 1.5, 0.65)
 
 _STATE = {
     "SYSTEM_NOT_READY": "not_initialized",
@@ -204,9 +218,13 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
         ("min_th_fast", 1),
         ("runs", 1),
         ("stride", 1),
+        ("retries", 0),
+        ("retry_memory_mb", 0),
     ):
         if int(p[key]) < lo:
             raise ArgumentError(f"estimate.orbslam3.{key}: found {p[key]}; expected an integer >= {lo}")
+    if not 0.0 <= float(p["retry_below"]) <= 1.0:
+        raise ArgumentError(f"estimate.orbslam3.retry_below: found {p['retry_below']}; expected 0..1")
     if int(p["min_th_fast"]) > int(p["ini_th_fast"]):
         raise ArgumentError(
             f"estimate.orbslam3.min_th_fast: found {p['min_th_fast']} > ini_th_fast {p['ini_th_fast']}; "
@@ -339,6 +357,56 @@ def _read_euroc(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     return rows[:, 0] * 1e-9, T
 
 
+def _retry_settings(p: dict[str, Any], j: int) -> dict[str, Any]:
+    """The parameters of retry ``j`` (1-based; <= 0: the plain run): another ``n_features``."""
+    if j <= 0:
+        return p
+    factor = RETRY_FEATURE_FACTORS[(j - 1) % len(RETRY_FEATURE_FACTORS)]
+    return {**p, "n_features": max(100, round(int(p["n_features"]) * factor))}
+
+
+def _misses(track: CameraTrack) -> int:
+    """Frames fed to the run that it did not track (``ok``) in the kept map."""
+    return int(np.sum(track.state != "ok"))
+
+
+def _tracked_from_start(track: CameraTrack, start: int) -> float:
+    """Fraction of the fed frames at or after ``start`` tracked (``ok``) in the kept map."""
+    after = track.frame >= start
+    return float(np.mean(track.state[after] == "ok")) if np.any(after) else 0.0
+
+
+class _HeldFrames:
+    """The frames of a camera, read once and held (up to ``budget_bytes``) to be fed again.
+
+    ``frames()`` gives the source the first time, recording it; later calls replay the record.
+    Once the record passes the budget it is dropped (``dropped``) and nothing can be replayed.
+    """
+
+    def __init__(self, source: Iterable[tuple[int, NDArray[np.uint8]]], budget_bytes: float) -> None:
+        self._source: Iterable[tuple[int, NDArray[np.uint8]]] | None = source
+        self._held: list[tuple[int, NDArray[np.uint8]]] = []
+        self._budget = budget_bytes
+        self.dropped = budget_bytes <= 0
+
+    def frames(self) -> Iterator[tuple[int, NDArray[np.uint8]]]:
+        if self._source is None:
+            if self.dropped:
+                raise RuntimeError("the frames were not held; they cannot be fed again")
+            yield from self._held
+            return
+        source, self._source = self._source, None
+        size = 0
+        for item in source:
+            if not self.dropped:
+                size += item[1].nbytes
+                if size > self._budget:
+                    self.dropped, self._held = True, []
+                else:
+                    self._held.append(item)
+            yield item
+
+
 class OrbSlam3Backend:
     """Monocular ORB-SLAM3. ``run`` returns a :class:`CameraTrack` (see the module docstring)."""
 
@@ -356,29 +424,64 @@ class OrbSlam3Backend:
         model = distortion_model(intrinsics)
         settings_text = settings_yaml(width, height, K, dist, p, model)
         runs = int(p["runs"])
+        retries = int(p["retries"])
         stride = int(p["stride"])
         every: list[int] = []  # every frame index given, fed or not
         source: Iterable[tuple[int, NDArray[np.uint8]]] = (
             (i, to_gray(NAME, i, img, width, height))
             for i, img in strided(frames, stride, int(p["trajectory_start"]), every)
         )
-        if runs > 1:
-            source = list(source)
-        results = [self._run_once(source, width, height, settings_text, p) for _ in range(runs)]
+        held = _HeldFrames(source, float(p["retry_memory_mb"]) * 1e6 if runs > 1 or retries else 0.0)
+        results: list[CameraTrack] = []
+        settings: list[dict[str, Any]] = []
+        retry_note = ""
+        while True:
+            j = len(results) - runs + 1  # retry number (<= 0: one of the plain runs)
+            run_p = _retry_settings(p, j)
+            text = settings_text if j <= 0 else settings_yaml(width, height, K, dist, run_p, model)
+            # A retry that has missed more frames than the best run cannot beat it: it is stopped.
+            most_misses = min((_misses(r) for r in results), default=None) if j > 0 else None
+            t_run = time.perf_counter()
+            results.append(self._run_once(held.frames(), width, height, text, run_p, most_misses))
+            settings.append(
+                {"n_features": int(run_p["n_features"]), "retry": max(j, 0), "s": time.perf_counter() - t_run}
+            )
+            if len(results) < runs:
+                if held.dropped:
+                    break
+                continue
+            best_fraction = max(_tracked_from_start(r, int(p["trajectory_start"])) for r in results)
+            if best_fraction >= float(p["retry_below"]) or j >= retries:
+                break
+            if held.dropped:
+                retry_note = (
+                    f"not retried: the frames exceed retry_memory_mb ({p['retry_memory_mb']} MB held at most)"
+                )
+                break
         fractions = [float(np.mean(r.state == "ok")) if len(r) else 0.0 for r in results]
+        # A stopped retry had missed more frames than the best run: it never has the most ok frames.
         best = max(
-            range(runs),
+            range(len(results)),
             key=lambda i: (int(np.sum(results[i].state == "ok")), -int(results[i].info["map_segments"])),
         )
         chosen = results[best]
         info = dict(chosen.info)
         info["runs"] = {
-            "count": runs,
+            "count": len(results),
             "chosen": best,
             "rule": "most frames ok in the map holding the trajectory start; ties: fewest map segments",
             "tracked_fraction": fractions,
             "tracked_fraction_spread": float(np.max(fractions) - np.min(fractions)),
+            "tracked_fraction_from_start": [
+                _tracked_from_start(r, int(p["trajectory_start"])) for r in results
+            ],
+            "settings": settings,
+            "stopped_early": [bool(r.info.get("stopped_early", False)) for r in results],
+            "retries_used": max(0, len(results) - runs),
+            "retry_below": float(p["retry_below"]),
         }
+        if retry_note:
+            info["runs"]["note"] = retry_note
         if stride > 1:
             return fill_skipped(chosen, np.asarray(every, np.int64), info, stride)
         return CameraTrack(
@@ -400,7 +503,9 @@ class OrbSlam3Backend:
         height: int,
         settings_text: str,
         p: dict[str, Any],
+        most_misses: int | None = None,
     ) -> CameraTrack:
+        """One ORB-SLAM3 run; it stops feeding once more than ``most_misses`` frames were not ok."""
         import pyorbslam3
 
         fps = float(p["fps"])
@@ -432,9 +537,14 @@ class OrbSlam3Backend:
                         f"{p['vocabulary']}: ORB-SLAM3 refused the vocabulary ({text.strip()[-200:]})"
                     )
                 seg = 0
+                misses = 0
+                stopped = False
                 try:
                     t0 = time.perf_counter()
                     for i, gray in frames:
+                        if most_misses is not None and misses > most_misses:
+                            stopped = True
+                            break
                         if idx and i <= idx[-1]:
                             raise ArgumentError(
                                 f"{NAME}: frame {i} after frame {idx[-1]}; expected increasing frames"
@@ -462,6 +572,7 @@ class OrbSlam3Backend:
                             if state in ("ok", "recently_lost"):
                                 states[-1] = "lost"
                                 segment[-1] = -1
+                        misses += states[-1] != "ok"
                     timings["track_s"] = time.perf_counter() - t0
                 finally:
                     t0 = time.perf_counter()
@@ -501,6 +612,7 @@ class OrbSlam3Backend:
             p,
             settings_text=settings_text,
             T_kf=T_kf,
+            stopped=stopped,
         )
 
     def _assemble(
@@ -520,6 +632,7 @@ class OrbSlam3Backend:
         p: dict[str, Any],
         settings_text: str,
         T_kf: NDArray[np.float64] | None = None,
+        stopped: bool = False,
     ) -> CameraTrack:
         n = len(frame)
         fps = float(p["fps"])
@@ -605,6 +718,7 @@ class OrbSlam3Backend:
             "refined_frames": refined,
             "refine": info_refine,
             "log_tail": log_tail,
+            "stopped_early": stopped,  # a retry stopped once it could no longer beat the best run
         }
         return CameraTrack(
             NAME, frame, T, state, np.asarray(points, np.int64), map_id, map_points, keyframe, info
