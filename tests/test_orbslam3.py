@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -255,7 +256,9 @@ def _fake_runs(monkeypatch: pytest.MonkeyPatch, segments: list[list[int]]) -> li
     calls: list[dict[str, object]] = []
     tracks = iter([_assemble(seg, 2) for seg in segments])
 
-    def run_once(self: object, frames: object, w: int, h: int, text: str, p: dict, most: object = None) -> object:
+    def run_once(
+        self: object, frames: object, w: int, h: int, text: str, p: dict, most: object = None
+    ) -> Any:
         fed = [i for i, _ in frames]  # type: ignore[attr-defined]
         calls.append({"fed": fed, "n_features": p["n_features"], "text": text, "most_misses": most})
         return next(tracks)
@@ -297,7 +300,8 @@ def test_retries_off_or_a_video_too_long_to_hold_track_once(monkeypatch: pytest.
     assert len(calls) == 1 and tr.info["runs"]["count"] == 1 and "note" not in tr.info["runs"]
     calls = _fake_runs(monkeypatch, [[0, 0, 0, 0, -1, -1, -1, -1]])
     # 8 frames of 76.8 kB do not fit in 0.5 MB: one run, and the note says why there was no retry.
-    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"trajectory_start": 2, "retry_memory_mb": 0.5})
+    params = {"trajectory_start": 2, "retry_memory_mb": 0.5}
+    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), params)
     assert len(calls) == 1 and "retry_memory_mb" in tr.info["runs"]["note"]
     with pytest.raises(ArgumentError, match="retry_below"):
         O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"retry_below": 1.5})

@@ -170,6 +170,7 @@ def test_cli_vocab_build_and_info(tmp_path: Path) -> None:
         app, ["vocab", "build", str(folder), "--out", str(out), "--k", "4", "--levels", "2"]
     )
     assert res.exit_code == 0, res.output
+    assert "warning: --levels 2" in res.stderr and "use --levels 5 or more" in res.stderr
     voc = V.read_text(out)
     assert (voc.k, voc.L, voc.n_nodes) == (4, 2, 4 + 16)
     res = CliRunner().invoke(app, ["vocab", "info", str(out)])

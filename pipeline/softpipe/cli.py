@@ -378,15 +378,25 @@ def calibrate(
 def vocab_build(
     inputs: Annotated[list[Path], typer.Argument(help="Videos and/or image folders to train on.")],
     out: Annotated[Path, typer.Option("--out", help="Vocabulary text file to write.")],
-    k: Annotated[int, typer.Option("--k", help="Branching factor.")] = 10,
-    levels: Annotated[int, typer.Option("--levels", help="Tree depth.")] = 4,
+    k: Annotated[int, typer.Option("--k", help="Branching factor.")] = 5,
+    levels: Annotated[
+        int, typer.Option("--levels", help="Tree depth (ORB-SLAM3 needs more than 4, docs/slam-backends.md).")
+    ] = 6,
 ) -> None:
     """Train a DBoW2 text vocabulary of ORB descriptors (k-majority tree, idf weights).
 
-    Example: softpipe vocab build lab_videos/ --out voc.txt --k 10 --levels 4
+    The defaults (k 5, 6 levels) are those of the shipped vocabulary. Every 10th frame of a video
+    is used. Example: softpipe vocab build lab_videos/ --out voc.txt
     """
-    from softpipe.slam.vocab import build_from_inputs, stderr_progress
+    from softpipe.slam.vocab import SHALLOW_LEVELS, build_from_inputs, stderr_progress
 
+    if levels <= SHALLOW_LEVELS:
+        typer.echo(
+            f"warning: --levels {levels}: ORB-SLAM3 matches features only within their vocabulary node "
+            f"{SHALLOW_LEVELS} levels above the leaves, so a tree of {levels} levels puts every feature in "
+            f"one group (slow, ambiguous matching, lost tracks); use --levels {SHALLOW_LEVELS + 1} or more",
+            err=True,
+        )
     voc = build_from_inputs(inputs, out, k=k, levels=levels, progress=stderr_progress)
     typer.echo(f"{out}: k={voc.k} L={voc.L} nodes={voc.n_nodes} words={voc.n_words}")
 

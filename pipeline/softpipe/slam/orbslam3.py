@@ -21,7 +21,9 @@ What the backend does for one camera:
    both hold, so frames the export skips keep a consistent tracker pose.
 5. ``runs > 1`` repeats the whole run (ORB-SLAM3 is multi-threaded and not deterministic), reports
    the spread of tracked fractions and keeps the run with most ``ok`` frames in the kept map
-   (ties: fewest map segments) -- a rule that never looks at ground truth.
+   (ties: fewest map segments) -- a rule that never looks at ground truth. ``retries`` runs
+   again, with another number of features, while the best run lost more than ``1 - retry_below``
+   of the frames from the trajectory start (see :data:`RETRY_FEATURE_FACTORS`).
 
 Why tracking was lost 10-50 frames after the robot started bending, with a small self-trained
 vocabulary (docs/slam-backends.md has the measurements), and what fixes it:
@@ -417,7 +419,8 @@ class OrbSlam3Backend:
     ) -> CameraTrack:
         """Track the frames; ``params`` is the ``estimate.orbslam3`` group (keys of :data:`DEFAULTS`).
 
-        With ``runs > 1`` the frames are held in memory (grayscale) to be replayed.
+        With ``runs > 1`` or ``retries`` the frames are held in memory (grayscale, up to
+        ``retry_memory_mb``) to be fed again.
         """
         p = _check(check_params(NAME, params, DEFAULTS))
         width, height, K, dist = check_intrinsics(intrinsics)
@@ -448,6 +451,10 @@ class OrbSlam3Backend:
             )
             if len(results) < runs:
                 if held.dropped:
+                    retry_note = (
+                        f"1 of {runs} runs: the frames exceed retry_memory_mb "
+                        f"({p['retry_memory_mb']} MB held at most)"
+                    )
                     break
                 continue
             best_fraction = max(_tracked_from_start(r, int(p["trajectory_start"])) for r in results)

@@ -421,11 +421,17 @@ def descriptors_of(
     return out
 
 
+#: ORB-SLAM3 groups a frame's features by their vocabulary node this many levels above the leaves
+#: (``levelsup`` of its bag-of-words computation) and matches only within a group: a tree of at most
+#: this many levels puts all features in the root's group.
+SHALLOW_LEVELS = 4
+
+
 def build_from_inputs(
     inputs: Sequence[Path | str],
     out: Path | str,
-    k: int = 10,
-    levels: int = 4,
+    k: int = 5,
+    levels: int = 6,
     *,
     n_features: int = 1000,
     video_step: int = 10,
