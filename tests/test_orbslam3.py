@@ -271,7 +271,7 @@ def test_a_lost_run_is_retried_with_other_features_until_one_tracks(monkeypatch:
     # 8 frames, trajectory from frame 2: run 1 tracks 3 of 6 (50 %), retry 1 tracks 6 of 6.
     calls = _fake_runs(monkeypatch, [[0, 0, 0, 0, 0, -1, -1, -1], [-1, 0, 0, 0, 0, 0, 0, 0], [0] * 8])
     frames = [(i, np.full((240, 320), i, np.uint8)) for i in range(8)]
-    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"trajectory_start": 2})
+    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"trajectory_start": 2, "retries": 2})
     runs = tr.info["runs"]
     assert runs["count"] == 2 and runs["chosen"] == 1 and runs["retries_used"] == 1  # 100 %: no 2nd retry
     assert runs["tracked_fraction_from_start"] == [0.5, 1.0]
@@ -286,7 +286,8 @@ def test_a_lost_run_is_retried_with_other_features_until_one_tracks(monkeypatch:
 def test_retries_stop_at_their_count_and_keep_the_best(monkeypatch: pytest.MonkeyPatch) -> None:
     calls = _fake_runs(monkeypatch, [[0, 0, 0, 0, -1, -1, -1, -1], [0] * 5 + [-1] * 3, [0] * 3 + [-1] * 5])
     frames = [(i, np.zeros((240, 320), np.uint8)) for i in range(8)]
-    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"trajectory_start": 2, "n_features": 2000})
+    params = {"trajectory_start": 2, "n_features": 2000, "retries": 2}
+    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), params)
     runs = tr.info["runs"]
     assert runs["count"] == 3 and runs["chosen"] == 1 and runs["retries_used"] == 2
     assert [c["n_features"] for c in calls] == [2000, 2500, 1600]

@@ -94,8 +94,9 @@ DEFAULTS: dict[str, Any] = {
     "stride": 1,
     # Runs again (up to this many times) while the best run so far tracked fewer than retry_below of
     # the fed frames from trajectory_start on; retry j extracts n_features * RETRY_FEATURE_FACTORS[j]
-    # features (on an idle machine the same settings repeat the same run). See _retry_settings.
-    "retries": 2,
+    # features (on an idle machine the same settings repeat the same run). See _retry_settings. On
+    # 2 x 63 paper-sim trials a second retry (0.8x features) added no trial tracked >= 95 %.
+    "retries": 1,
     "retry_below": 0.95,
     # Frames held in memory for the retries (grayscale), at most this many MB; a longer video is
     # tracked once and estimate.json says why.
