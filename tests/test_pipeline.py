@@ -283,3 +283,58 @@ def test_three_segments_replayed_truth_recover_every_segment(tmp_path: Path) -> 
         assert err < 1e-4, (seg, err)
     backbone = pd.read_parquet(tmp_path / "processed" / "backbone.parquet")
     assert set(backbone.segment) == {"seg1", "seg2", "seg3"}
+
+
+@pytest.mark.parametrize("retry_fits_better", [True, False])
+def test_poses_the_kinematics_fit_badly_are_tracked_again(
+    tiny_raw: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, retry_fits_better: bool
+) -> None:
+    """ORB-SLAM3 stand-in: a first run with 2 cm of noise on every camera position (no PCC shape
+    fits it), then the true poses (or 4 cm of noise): the run the PCC model fits better is kept."""
+    import softpipe.stages.estimate as E
+    from softpipe.slam.base import CameraTrack
+    from softpipe.stages.ingest import IngestParams, run_ingest
+
+    interim = tmp_path / "interim"
+    run_ingest(tiny_raw / "tiny", IngestParams(), interim)
+    truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
+    T_true = transform_from_pose7(truth[POSE].to_numpy())
+    rng = np.random.default_rng(0)
+
+    def noisy(sigma_m: float) -> np.ndarray:
+        T = T_true.copy()
+        T[30:, :3, 3] += rng.normal(0.0, sigma_m, (len(T) - 30, 3))  # the calibration move stays exact
+        return T
+
+    runs = [noisy(0.02), T_true if retry_fits_better else noisy(0.04)]
+    calls: list[dict[str, object]] = []
+
+    def fake_backend(backend: str, video: object, intr: object, params: dict, **kw: object) -> CameraTrack:
+        calls.append(dict(params))
+        n = len(T_true)
+        T, ok = runs[len(calls) - 1], np.full(n, "ok")
+        return CameraTrack("orbslam3", np.arange(n), T, ok, np.full(n, 100), np.zeros(n, int), info={})
+
+    monkeypatch.setattr(E, "_run_backend", fake_backend)
+    params = E.EstimateParams(backend="orbslam3", bridge_lost=False, kinematic_retry_cost=0.01)
+    result = E.run_estimate(interim, params, tmp_path / "processed")
+    retry = result.cameras["tip"]["kinematic_retry"]
+    assert len(calls) == 2 and calls[1]["n_features"] == 1250 and calls[1]["retries"] == 0
+    assert retry["done"] and retry["cost"] > 0.01 and retry["orbslam3"]["n_features"] == 1250
+    slam = pd.read_parquet(tmp_path / "processed" / "slam.parquet")
+    kept = runs[1] if retry_fits_better else runs[0]
+    assert np.allclose(slam[["slam_tx", "slam_ty", "slam_tz"]].to_numpy(), kept[:, :3, 3])
+    shape = pd.read_parquet(tmp_path / "processed" / "shape.parquet")
+    doc = json.loads((tmp_path / "processed" / "estimate.json").read_text())
+    if retry_fits_better:
+        assert retry["kept"] == "retry" and retry["cost_retry"] < 1e-3 < retry["cost"]
+    else:
+        assert retry["kept"] == "first" and retry["cost_retry"] > retry["cost"]
+    assert shape["cost"].mean() == pytest.approx(min(retry["cost"], retry["cost_retry"]), rel=1e-9)
+    assert sum("fitted the PCC model badly" in w for w in doc["warnings"]) == 1
+    # Off (0) or a cost below the threshold: one run, no record.
+    for cost, out in ((0.0, "p0"), (10.0, "p10")):
+        calls.clear()
+        params = E.EstimateParams(backend="orbslam3", bridge_lost=False, kinematic_retry_cost=cost)
+        assert "kinematic_retry" not in E.run_estimate(interim, params, tmp_path / out).cameras["tip"]
+        assert len(calls) == 1

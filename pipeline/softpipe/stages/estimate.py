@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import time
 from collections.abc import Iterator
@@ -105,6 +106,13 @@ class EstimateParams(BaseModel):
     )
     bridge_min_inliers: int = Field(
         25, ge=8, description="rotation odometry: consistent tracks needed to measure a frame pair"
+    )
+    kinematic_retry_cost: float = Field(
+        0.08,
+        ge=0,
+        description="orbslam3: a camera whose poses the PCC model fits with a mean projection cost above "
+        "this (m + lambda_R rad) is tracked once more with another feature count; the better fit is kept "
+        "(0: never)",
     )
     backbone_samples: int = Field(20, ge=2, le=200, description="backbone points per segment")
     orbslam3: dict[str, Any] = Field(default_factory=dict, description="ORB-SLAM3 backend parameters")
@@ -544,6 +552,23 @@ def _pose_frame(prefix: str, T: FloatArray) -> dict[str, FloatArray]:
     return {prefix + name: out[:, j] for j, name in enumerate(POSE)}
 
 
+def _segment_cost(res: Any, segment: int) -> float:
+    """Mean projection cost of one segment over the frames it was fitted on (NaN: none)."""
+    c = np.asarray(res.cost)[:, segment]
+    c = c[np.isfinite(c)]
+    return float(c.mean()) if c.size else math.nan
+
+
+def _retry_overrides(params: EstimateParams, info: dict[str, Any]) -> dict[str, Any]:
+    """ORB-SLAM3 parameters for a kinematic retry: the next feature count after the runs already made."""
+    from softpipe.slam.orbslam3 import DEFAULTS, RETRY_FEATURE_FACTORS
+
+    runs = int(((info.get("backend_info") or {}).get("runs") or {}).get("count", 1))
+    n0 = int(params.orbslam3.get("n_features", DEFAULTS["n_features"]))
+    factor = RETRY_FEATURE_FACTORS[(runs - 1) % len(RETRY_FEATURE_FACTORS)]
+    return {"n_features": max(100, round(n0 * factor)), "retries": 0, "runs": 1}
+
+
 def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> EstimateResult:
     """Estimate SLAM poses, scale and PCC shape for one ingested trial; see the module doc."""
     from softpipe import kinematics
@@ -562,241 +587,307 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     frames_df, _ = tables.read_table(interim_dir / "frames.parquet", tables.FRAMES)
     warnings: list[str] = []
     cam_info: dict[str, dict[str, Any]] = {}
-    slam_rows: list[pd.DataFrame] = []
     s0_poses: dict[str, tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]] = {}
     timings: dict[str, float] = {}
 
     # Base to tip (Algorithm 1 order): a distal camera's kinematic scale needs the proximal fit.
     order = sorted(range(len(spec.cameras)), key=lambda k: robot.cameras[k].segment)
+    odometry_cache: dict[str, tuple[FloatArray, dict[str, Any]]] = {}
+    cam_warnings: dict[str, list[str]] = {}
+    slam_rows: dict[str, pd.DataFrame] = {}
+
+    def process_camera(ci: int, overrides: dict[str, Any], alongside: contextlib.ExitStack) -> None:
+        """SLAM, scale, S0 alignment and bridge of camera ``ci`` (backend params ``overrides``)."""
+        cam = spec.cameras[ci]
+        cam_w = cam_warnings[cam.name] = []
+        t_cam = time.perf_counter()
+        files = trial.files(cam.name)
+        fdf = frames_df[frames_df["camera"] == cam.name].sort_values("frame")
+        if fdf.empty:
+            raise TrialError(f"{interim_dir / 'frames.parquet'}: no frames for camera {cam.name!r}")
+        vindex = index_video(files.video, files.timestamps)
+        intr, note = fit_to_video(read_intrinsics(files.intrinsics), vindex.width, vindex.height)
+        if note:
+            cam_w.append(f"camera {cam.name}: {note}")
+        t0 = cam.calibration.last_frame + 1 if cam.calibration is not None else 0
+        size = _slam_size(vindex.width, vindex.height, params.slam_max_width)
+        if size is not None:
+            # ORB-SLAM3 is tuned for VGA-class images: at 1080p its fixed feature budget spreads over
+            # four times the pixels, extraction costs more per frame, and initialisation on the
+            # lab's repetitive checkerboard floor failed; the calibration is scaled to match.
+            intr, note = fit_to_video(intr, *size)
+            cam_w.append(f"camera {cam.name}: SLAM ran at {size[0]}x{size[1]} ({note})")
+        # Started beside SLAM at the lowest CPU priority, the rotation odometry is usually done by
+        # the time SLAM is (paced SLAM leaves a core mostly idle); dropped when SLAM tracked all.
+        vo_job = (
+            alongside.enter_context(_AlongsideOdometry((files.video, size, intr, len(fdf), t0, params)))
+            if params.bridge_lost
+            and params.bridge_alongside
+            and params.isolate_backend
+            and params.backend != "replay"
+            and cam.name not in odometry_cache
+            else None
+        )
+        track = _run_backend(
+            params.backend,
+            files.video,
+            intr,
+            {
+                **_backend_params(params, cam.name, fdf["t_camera_ns"].to_numpy(), t0, _fps(vindex)),
+                **overrides,
+            },
+            isolate=params.isolate_backend,
+            retries=params.crash_retries,
+            size=size,
+            timeout_s=_slam_timeout(params, len(fdf)),
+        )
+        if len(track) != len(fdf) or not np.array_equal(track.frame, fdf["frame"].to_numpy()):
+            raise SlamError(
+                f"camera {cam.name}: backend {params.backend!r} returned {len(track)} frames, "
+                f"the video index has {len(fdf)}"
+            )
+        if t0 >= len(track):
+            raise TrialError(
+                f"{trial.yaml_path}: cameras[{ci}].calibration.last_frame = {t0 - 1} leaves no "
+                f"trajectory frames in a video of {len(track)} frames"
+            )
+        # RECENTLY_LOST poses are the motion model's guesses while the tracker searches; a few
+        # frames of them bridge a short dropout, a long run of them drifts without measurement.
+        posed = track.posed & ~_stale_guesses(track.state, params.recently_lost_max_frames)
+        traj_posed = np.flatnonzero(posed[t0:])
+        if traj_posed.size == 0:
+            raise SlamError(
+                f"camera {cam.name}: {params.backend} never tracked a trajectory frame "
+                f"(states: {dict(zip(*np.unique(track.state, return_counts=True), strict=True))}); "
+                "check the video's texture and lighting, the intrinsics, or try another backend"
+            )
+        tie = t0 + int(traj_posed[0])
+        if tie != t0:
+            cam_w.append(
+                f"camera {cam.name}: not tracked at t0 (frame {t0}); S0 tied at frame {tie} instead, "
+                "where the robot is assumed still straight"
+            )
+        # Scale: calibration baseline when available (and asked), else kinematics.
+        calib = cam.calibration
+        use_calib = (
+            params.scale in ("auto", "calibration") and calib is not None and calib.baseline_m is not None
+        )
+        if params.scale == "calibration" and not use_calib:
+            raise TrialError(
+                f"{trial.yaml_path}: estimate.scale is 'calibration' but cameras[{ci}] has no "
+                "calibration.baseline_m"
+            )
+        T_slam = track.T_slam_C.copy()
+        T_slam[~posed] = np.nan
+        if use_calib and params.scale == "auto":
+            assert calib is not None
+            # The baseline is the metric length of the whole move; when SLAM initialises part-way
+            # through it, the SLAM length of the tracked part cannot be compared with it.
+            tracked_move = np.flatnonzero(posed[calib.first_frame : calib.last_frame + 1])
+            first_ok = calib.first_frame + int(tracked_move[0]) if tracked_move.size else None
+            if first_ok is None or first_ok > calib.first_frame + params.calibration_slack_frames:
+                use_calib = False
+                cam_w.append(
+                    f"camera {cam.name}: SLAM tracked the calibration move only from frame {first_ok} "
+                    f"(move {calib.first_frame}..{calib.last_frame}); scale from the kinematics instead"
+                )
+        if use_calib:
+            assert calib is not None and calib.baseline_m is not None
+            scale, diag = align.scale_from_baseline(
+                T_slam,
+                calib.first_frame,
+                calib.last_frame,
+                calib.baseline_m,
+                window=params.calibration_window,
+            )
+            source = "calibration"
+            implausible = _implausible_move(diag)
+            if implausible and params.scale == "auto":
+                cam_w.append(
+                    f"camera {cam.name}: in SLAM the calibration move {implausible}; "
+                    "scale from the kinematics instead"
+                )
+                use_calib = False
+        if not use_calib:
+            q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), params.lambda_R)
+            scale, diag = align.scale_from_kinematics(
+                T_slam, robot, ci, tie, q_proximal=q_prox, lambda_R=params.lambda_R
+            )
+            source = "kinematics"
+            if diag.get("at_bound"):
+                cam_w.append(
+                    f"camera {cam.name}: the kinematic scale {scale:.3g} lies on its search bound: "
+                    "the trajectory does not constrain it (too little bending, or SLAM translation "
+                    "inconsistent with the PCC model); treat this camera's translation as unreliable"
+                )
+        T_S0_C0 = align.initial_camera_pose(robot, ci)
+        bridge = params.bridge_lost and not (track.state[t0:] == "ok").all()
+        relative: FloatArray | None = None
+        vo_info: dict[str, Any] = {}
+        T_tie = T_S0_C0
+        if vo_job is not None and not bridge:
+            vo_job.cancel()
+        if bridge:
+            t_vo = time.perf_counter()
+            done = vo_job.result() if vo_job is not None else odometry_cache.get(cam.name)
+            if done is not None:
+                relative, vo_info = done[0], dict(done[1])
+            else:  # not started beside SLAM, or not done (a busy machine starves nice 19)
+                relative, vo_info = _odometry(files.video, size, intr, len(track), t0, params)
+                vo_info["alongside"] = False
+            odometry_cache[cam.name] = (relative, dict(vo_info))  # the rotations do not depend on SLAM
+            timings[f"bridge_{cam.name}_s"] = time.perf_counter() - t_vo
+            late = _late_tie_pose(robot, ci, relative, t0, tie) if tie != t0 else None
+            if late is not None:
+                T_tie = late
+                cam_w.append(
+                    f"camera {cam.name}: S0 tied at frame {tie} to the pose the rotation odometry gives "
+                    "there (chained from the straight start at t0)"
+                )
+        T_S0 = align.slam_to_s0(T_slam, T_tie, scale, tie)
+        T_meas = T_S0
+        bridged = np.zeros(len(track), dtype=bool)
+        R_bridged = np.full((len(track), 3, 3), np.nan)
+        if bridge:
+            assert relative is not None
+            t_vo = time.perf_counter()
+            R_bridged, bridged, rejected, more = _bridge(relative, T_S0, track.state, posed, t0, T_S0_C0)
+            vo_info.update(more)
+            T_meas = T_S0.copy()
+            T_meas[rejected] = np.nan
+            T_meas[bridged] = _rotation_only(R_bridged[bridged])  # the projection fits these on rotation
+            timings[f"bridge_{cam.name}_s"] += time.perf_counter() - t_vo
+            vo_info["time_s"] = round(timings[f"bridge_{cam.name}_s"], 3)
+        s0_poses[cam.name] = (fdf["frame"].to_numpy(), fdf["t_ns"].to_numpy(), T_meas)
+        traj = slice(t0, None)
+        # Frames the backend skipped (its ``stride``) and filled in between two tracked ones.
+        stride = int(dict(track.info).get("stride", {}).get("stride", 1))
+        interpolated = posed & ((track.frame - t0) % stride != 0)
+        cam_info[cam.name] = {
+            "backend": params.backend,
+            "segment": cam.segment,
+            "tracked_fraction": float(np.mean(track.state[traj] == "ok")),
+            "tracked_fraction_all_frames": track.tracked_fraction,
+            "posed_fraction": float(np.mean(posed[traj])),
+            "stride": stride,
+            "interpolated_fraction": float(np.mean(interpolated[traj])),
+            "tracked_fraction_fed": float(
+                np.mean(track.state[traj][(track.frame[traj] - t0) % stride == 0] == "ok")
+            ),
+            "bridged_fraction": float(np.mean(bridged[traj])),
+            "covered_fraction": float(np.mean((posed | bridged)[traj])),
+            "rotation_odometry": json_safe(vo_info),
+            "frames_total": len(track),
+            "trajectory_start_frame": t0,
+            "tie_frame": tie,
+            "scale": float(scale),
+            "scale_source": source,
+            "scale_diagnostics": json_safe(diag),
+            "states": {
+                str(k): int(v) for k, v in zip(*np.unique(track.state, return_counts=True), strict=True)
+            },
+            "maps": sorted({int(m) for m in track.map_id if m >= 0}),
+            "backend_info": json_safe(dict(track.info)),
+            "intrinsics": str(files.intrinsics.name),
+        }
+        slam_rows[cam.name] = pd.DataFrame(
+            {
+                "backend": params.backend,
+                "run": int(track.info.get("kept_run", 0)) if isinstance(track.info, dict) else 0,
+                "camera": cam.name,
+                "frame": track.frame,
+                "t_ns": fdf["t_ns"].to_numpy(),
+                "state": track.state.astype(str),
+                "tracked_points": track.tracked_points,
+                **_pose_frame("slam_", track.T_slam_C),
+                **_pose_frame("s0_", T_S0),
+                "bridged": bridged,
+                **_bridged_quaternions(R_bridged, bridged),
+            }
+        )
+        timings[f"slam_{cam.name}_s"] = time.perf_counter() - t_cam
+
+    def project_all() -> tuple[Any, NDArray[np.int64], NDArray[np.int64], str]:
+        """PCC projection of every camera's S0 poses over the reference camera's trajectory frames."""
+        # Projection over the trajectory frames of the reference camera (the first camera's clock).
+        t_proj = time.perf_counter()
+        ref_cam = spec.cameras[0].name
+        ref_frames, ref_t, _ = s0_poses[ref_cam]
+        t0_ref = cam_info[ref_cam]["trajectory_start_frame"]
+        sel = ref_frames >= t0_ref
+        frames_traj, t_traj = ref_frames[sel], ref_t[sel]
+        period = float(np.median(np.diff(ref_t))) if len(ref_t) > 1 else 1e9
+        T_meas = np.full((len(frames_traj), robot.n_cameras, 4, 4), np.nan)
+        for ci, cam in enumerate(spec.cameras):
+            _, t_c, T_c = s0_poses[cam.name]
+            j = (
+                np.clip(np.searchsorted(t_c, t_traj), 1, len(t_c) - 1)
+                if len(t_c) > 1
+                else np.zeros_like(t_traj)
+            )
+            if len(t_c) > 1:
+                left_closer = np.abs(t_c[j - 1] - t_traj) < np.abs(t_c[j] - t_traj)
+                j = np.where(left_closer, j - 1, j)
+            close = np.abs(t_c[j] - t_traj) <= 0.5 * period
+            T_meas[close, ci] = T_c[j[close]]
+        try:
+            res = project(T_meas, robot, lambda_R=params.lambda_R, method=params.projection_method)
+        except ProjectionError:
+            raise
+        timings["projection_s"] = time.perf_counter() - t_proj
+        return res, frames_traj, t_traj, ref_cam
+
     with contextlib.ExitStack() as alongside:  # odometry children still running are stopped
         for ci in order:
-            cam = spec.cameras[ci]
-            t_cam = time.perf_counter()
-            files = trial.files(cam.name)
-            fdf = frames_df[frames_df["camera"] == cam.name].sort_values("frame")
-            if fdf.empty:
-                raise TrialError(f"{interim_dir / 'frames.parquet'}: no frames for camera {cam.name!r}")
-            vindex = index_video(files.video, files.timestamps)
-            intr, note = fit_to_video(read_intrinsics(files.intrinsics), vindex.width, vindex.height)
-            if note:
-                warnings.append(f"camera {cam.name}: {note}")
-            t0 = cam.calibration.last_frame + 1 if cam.calibration is not None else 0
-            size = _slam_size(vindex.width, vindex.height, params.slam_max_width)
-            if size is not None:
-                # ORB-SLAM3 is tuned for VGA-class images: at 1080p its fixed feature budget spreads over
-                # four times the pixels, extraction costs more per frame, and initialisation on the
-                # lab's repetitive checkerboard floor failed; the calibration is scaled to match.
-                intr, note = fit_to_video(intr, *size)
-                warnings.append(f"camera {cam.name}: SLAM ran at {size[0]}x{size[1]} ({note})")
-            # Started beside SLAM at the lowest CPU priority, the rotation odometry is usually done by
-            # the time SLAM is (paced SLAM leaves a core mostly idle); dropped when SLAM tracked all.
-            vo_job = (
-                alongside.enter_context(_AlongsideOdometry((files.video, size, intr, len(fdf), t0, params)))
-                if params.bridge_lost
-                and params.bridge_alongside
-                and params.isolate_backend
-                and params.backend != "replay"
-                else None
-            )
-            track = _run_backend(
-                params.backend,
-                files.video,
-                intr,
-                _backend_params(params, cam.name, fdf["t_camera_ns"].to_numpy(), t0, _fps(vindex)),
-                isolate=params.isolate_backend,
-                retries=params.crash_retries,
-                size=size,
-                timeout_s=_slam_timeout(params, len(fdf)),
-            )
-            if len(track) != len(fdf) or not np.array_equal(track.frame, fdf["frame"].to_numpy()):
-                raise SlamError(
-                    f"camera {cam.name}: backend {params.backend!r} returned {len(track)} frames, "
-                    f"the video index has {len(fdf)}"
-                )
-            if t0 >= len(track):
-                raise TrialError(
-                    f"{trial.yaml_path}: cameras[{ci}].calibration.last_frame = {t0 - 1} leaves no "
-                    f"trajectory frames in a video of {len(track)} frames"
-                )
-            # RECENTLY_LOST poses are the motion model's guesses while the tracker searches; a few
-            # frames of them bridge a short dropout, a long run of them drifts without measurement.
-            posed = track.posed & ~_stale_guesses(track.state, params.recently_lost_max_frames)
-            traj_posed = np.flatnonzero(posed[t0:])
-            if traj_posed.size == 0:
-                raise SlamError(
-                    f"camera {cam.name}: {params.backend} never tracked a trajectory frame "
-                    f"(states: {dict(zip(*np.unique(track.state, return_counts=True), strict=True))}); "
-                    "check the video's texture and lighting, the intrinsics, or try another backend"
-                )
-            tie = t0 + int(traj_posed[0])
-            if tie != t0:
-                warnings.append(
-                    f"camera {cam.name}: not tracked at t0 (frame {t0}); S0 tied at frame {tie} instead, "
-                    "where the robot is assumed still straight"
-                )
-            # Scale: calibration baseline when available (and asked), else kinematics.
-            calib = cam.calibration
-            use_calib = (
-                params.scale in ("auto", "calibration") and calib is not None and calib.baseline_m is not None
-            )
-            if params.scale == "calibration" and not use_calib:
-                raise TrialError(
-                    f"{trial.yaml_path}: estimate.scale is 'calibration' but cameras[{ci}] has no "
-                    "calibration.baseline_m"
-                )
-            T_slam = track.T_slam_C.copy()
-            T_slam[~posed] = np.nan
-            if use_calib and params.scale == "auto":
-                assert calib is not None
-                # The baseline is the metric length of the whole move; when SLAM initialises part-way
-                # through it, the SLAM length of the tracked part cannot be compared with it.
-                tracked_move = np.flatnonzero(posed[calib.first_frame : calib.last_frame + 1])
-                first_ok = calib.first_frame + int(tracked_move[0]) if tracked_move.size else None
-                if first_ok is None or first_ok > calib.first_frame + params.calibration_slack_frames:
-                    use_calib = False
-                    warnings.append(
-                        f"camera {cam.name}: SLAM tracked the calibration move only from frame {first_ok} "
-                        f"(move {calib.first_frame}..{calib.last_frame}); scale from the kinematics instead"
-                    )
-            if use_calib:
-                assert calib is not None and calib.baseline_m is not None
-                scale, diag = align.scale_from_baseline(
-                    T_slam,
-                    calib.first_frame,
-                    calib.last_frame,
-                    calib.baseline_m,
-                    window=params.calibration_window,
-                )
-                source = "calibration"
-                implausible = _implausible_move(diag)
-                if implausible and params.scale == "auto":
-                    warnings.append(
-                        f"camera {cam.name}: in SLAM the calibration move {implausible}; "
-                        "scale from the kinematics instead"
-                    )
-                    use_calib = False
-            if not use_calib:
-                q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), params.lambda_R)
-                scale, diag = align.scale_from_kinematics(
-                    T_slam, robot, ci, tie, q_proximal=q_prox, lambda_R=params.lambda_R
-                )
-                source = "kinematics"
-                if diag.get("at_bound"):
-                    warnings.append(
-                        f"camera {cam.name}: the kinematic scale {scale:.3g} lies on its search bound: "
-                        "the trajectory does not constrain it (too little bending, or SLAM translation "
-                        "inconsistent with the PCC model); treat this camera's translation as unreliable"
-                    )
-            T_S0_C0 = align.initial_camera_pose(robot, ci)
-            bridge = params.bridge_lost and not (track.state[t0:] == "ok").all()
-            relative: FloatArray | None = None
-            vo_info: dict[str, Any] = {}
-            T_tie = T_S0_C0
-            if vo_job is not None and not bridge:
-                vo_job.cancel()
-            if bridge:
-                t_vo = time.perf_counter()
-                done = vo_job.result() if vo_job is not None else None
-                if done is not None:
-                    relative, vo_info = done
-                else:  # not started beside SLAM, or not done (a busy machine starves nice 19)
-                    relative, vo_info = _odometry(files.video, size, intr, len(track), t0, params)
-                    vo_info["alongside"] = False
-                timings[f"bridge_{cam.name}_s"] = time.perf_counter() - t_vo
-                late = _late_tie_pose(robot, ci, relative, t0, tie) if tie != t0 else None
-                if late is not None:
-                    T_tie = late
-                    warnings.append(
-                        f"camera {cam.name}: S0 tied at frame {tie} to the pose the rotation odometry gives "
-                        "there (chained from the straight start at t0)"
-                    )
-            T_S0 = align.slam_to_s0(T_slam, T_tie, scale, tie)
-            T_meas = T_S0
-            bridged = np.zeros(len(track), dtype=bool)
-            R_bridged = np.full((len(track), 3, 3), np.nan)
-            if bridge:
-                assert relative is not None
-                t_vo = time.perf_counter()
-                R_bridged, bridged, rejected, more = _bridge(relative, T_S0, track.state, posed, t0, T_S0_C0)
-                vo_info.update(more)
-                T_meas = T_S0.copy()
-                T_meas[rejected] = np.nan
-                T_meas[bridged] = _rotation_only(R_bridged[bridged])  # the projection fits these on rotation
-                timings[f"bridge_{cam.name}_s"] += time.perf_counter() - t_vo
-                vo_info["time_s"] = round(timings[f"bridge_{cam.name}_s"], 3)
-            s0_poses[cam.name] = (fdf["frame"].to_numpy(), fdf["t_ns"].to_numpy(), T_meas)
-            traj = slice(t0, None)
-            # Frames the backend skipped (its ``stride``) and filled in between two tracked ones.
-            stride = int(dict(track.info).get("stride", {}).get("stride", 1))
-            interpolated = posed & ((track.frame - t0) % stride != 0)
-            cam_info[cam.name] = {
-                "backend": params.backend,
-                "segment": cam.segment,
-                "tracked_fraction": float(np.mean(track.state[traj] == "ok")),
-                "tracked_fraction_all_frames": track.tracked_fraction,
-                "posed_fraction": float(np.mean(posed[traj])),
-                "stride": stride,
-                "interpolated_fraction": float(np.mean(interpolated[traj])),
-                "tracked_fraction_fed": float(
-                    np.mean(track.state[traj][(track.frame[traj] - t0) % stride == 0] == "ok")
-                ),
-                "bridged_fraction": float(np.mean(bridged[traj])),
-                "covered_fraction": float(np.mean((posed | bridged)[traj])),
-                "rotation_odometry": json_safe(vo_info),
-                "frames_total": len(track),
-                "trajectory_start_frame": t0,
-                "tie_frame": tie,
-                "scale": float(scale),
-                "scale_source": source,
-                "scale_diagnostics": json_safe(diag),
-                "states": {
-                    str(k): int(v) for k, v in zip(*np.unique(track.state, return_counts=True), strict=True)
-                },
-                "maps": sorted({int(m) for m in track.map_id if m >= 0}),
-                "backend_info": json_safe(dict(track.info)),
-                "intrinsics": str(files.intrinsics.name),
-            }
-            slam_rows.append(
-                pd.DataFrame(
-                    {
-                        "backend": params.backend,
-                        "run": int(track.info.get("kept_run", 0)) if isinstance(track.info, dict) else 0,
-                        "camera": cam.name,
-                        "frame": track.frame,
-                        "t_ns": fdf["t_ns"].to_numpy(),
-                        "state": track.state.astype(str),
-                        "tracked_points": track.tracked_points,
-                        **_pose_frame("slam_", track.T_slam_C),
-                        **_pose_frame("s0_", T_S0),
-                        "bridged": bridged,
-                        **_bridged_quaternions(R_bridged, bridged),
-                    }
-                )
-            )
-            timings[f"slam_{cam.name}_s"] = time.perf_counter() - t_cam
-
-    # Projection over the trajectory frames of the reference camera (the first camera's clock).
-    t_proj = time.perf_counter()
-    ref_cam = spec.cameras[0].name
-    ref_frames, ref_t, _ = s0_poses[ref_cam]
-    t0_ref = cam_info[ref_cam]["trajectory_start_frame"]
-    sel = ref_frames >= t0_ref
-    frames_traj, t_traj = ref_frames[sel], ref_t[sel]
-    period = float(np.median(np.diff(ref_t))) if len(ref_t) > 1 else 1e9
-    T_meas = np.full((len(frames_traj), robot.n_cameras, 4, 4), np.nan)
-    for ci, cam in enumerate(spec.cameras):
-        _, t_c, T_c = s0_poses[cam.name]
-        j = np.clip(np.searchsorted(t_c, t_traj), 1, len(t_c) - 1) if len(t_c) > 1 else np.zeros_like(t_traj)
-        if len(t_c) > 1:
-            left_closer = np.abs(t_c[j - 1] - t_traj) < np.abs(t_c[j] - t_traj)
-            j = np.where(left_closer, j - 1, j)
-        close = np.abs(t_c[j] - t_traj) <= 0.5 * period
-        T_meas[close, ci] = T_c[j[close]]
-    try:
-        res = project(T_meas, robot, lambda_R=params.lambda_R, method=params.projection_method)
-    except ProjectionError:
-        raise
-    timings["projection_s"] = time.perf_counter() - t_proj
+            process_camera(ci, {}, alongside)
+    res, frames_traj, t_traj, ref_cam = project_all()
+    # Kinematics-aware check of the SLAM run: a camera whose poses the PCC model fits badly (mean
+    # projection cost over its segment above kinematic_retry_cost) is tracked once more with another
+    # number of ORB features, and the run whose poses fit better is kept. No ground truth is read.
+    for k, ci in enumerate(order if params.kinematic_retry_cost > 0 and params.backend == "orbslam3" else []):
+        name = spec.cameras[ci].name
+        cost = _segment_cost(res, robot.cameras[ci].segment)
+        if not cost > params.kinematic_retry_cost:
+            continue
+        record: dict[str, Any] = {"cost": cost, "threshold": params.kinematic_retry_cost}
+        later = [spec.cameras[cj].name for cj in order[k + 1 :]]
+        if any(cam_info[c]["scale_source"] == "kinematics" for c in later):
+            # Their kinematic scales were fitted on this camera's poses: redoing it would leave them stale.
+            cam_info[name]["kinematic_retry"] = {**record, "done": False, "why": "later cameras' scale"}
+            continue
+        t_retry = time.perf_counter()
+        saved = (cam_info[name], slam_rows[name], s0_poses[name], cam_warnings[name], dict(timings))
+        overrides = _retry_overrides(params, cam_info[name])
+        try:
+            with contextlib.ExitStack() as alongside:
+                process_camera(ci, overrides, alongside)
+            again = project_all()
+            cost_again = _segment_cost(again[0], robot.cameras[ci].segment)
+        except (SlamError, ProjectionError) as err:  # the first run stands; the reason is recorded
+            again, cost_again, record["error"] = None, math.nan, str(err)
+        keep = again is not None and cost_again < cost
+        if keep:
+            assert again is not None
+            res, frames_traj, t_traj, ref_cam = again
+        else:
+            cam_info[name], slam_rows[name], s0_poses[name], cam_warnings[name] = saved[:4]
+            timings.clear()
+            timings.update(saved[4])
+        timings[f"kinematic_retry_{name}_s"] = time.perf_counter() - t_retry
+        cam_info[name]["kinematic_retry"] = {
+            **record,
+            "done": True,
+            "orbslam3": overrides,
+            "cost_retry": cost_again,
+            "kept": "retry" if keep else "first",
+        }
+        cam_warnings[name].append(
+            f"camera {name}: the SLAM poses fitted the PCC model badly (mean cost {cost:.3g} > "
+            f"{params.kinematic_retry_cost:g}); tracked again with {overrides['n_features']} features "
+            f"(mean cost {cost_again:.3g}): kept the {'retry' if keep else 'first run'}"
+        )
+    for ci in order:
+        warnings.extend(cam_warnings[spec.cameras[ci].name])
 
     shape_parts = []
     for si, seg in enumerate(robot.segments):
@@ -870,7 +961,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     }
     with atomic_path(out_dir) as tmp:
         tmp.mkdir(parents=True)
-        write_table(tmp / "slam.parquet", tables.SLAM, pd.concat(slam_rows, ignore_index=True))
+        slam_df = pd.concat([slam_rows[spec.cameras[ci].name] for ci in order], ignore_index=True)
+        write_table(tmp / "slam.parquet", tables.SLAM, slam_df)
         write_table(tmp / "shape.parquet", tables.SHAPE, shape_df)
         write_table(tmp / "backbone.parquet", tables.BACKBONE, bb_df)
         doc["timings_s"]["total"] = round(time.perf_counter() - start, 4)
