@@ -177,6 +177,8 @@ def trial_records(
             rec["estimate_s"] = _num((est.get("timings_s") or {}).get("total"))
             runs = ((ecam.get("backend_info") or {}).get("runs") or {}) if ecam else {}
             rec["slam_runs"] = runs.get("count")  # ORB-SLAM3: runs + retries (None: other backends)
+            # The estimate stage's kinematic retry: None (not needed), "first" or "retry" (the run kept).
+            rec["kinematic_retry"] = ((ecam.get("kinematic_retry") or {}) if ecam else {}).get("kept")
             records.append(rec)
     return records, rows
 
