@@ -105,9 +105,17 @@ DEFAULTS: dict[str, Any] = {
 
 #: Retry j (1-based) extracts ``n_features * RETRY_FEATURE_FACTORS[j - 1]`` ORB features (then the
 #: factors repeat). Which features ORB-SLAM3 keeps decides which frame pair initialises the map and
-#: which keyframes follow: on paper-sim trials that lost the track with 1000 features, 800 or 1250
-#: initialised 60 frames earlier or held the track through the bend (docs/slam-backends.md).
+#: which keyframes follow: on sim_traj1_L100_p5, 1000 features initialised at frame 74, 700 or 1500
+#: at frame 14; in the paper-sim studies a 1250-feature retry was the run kept in 18-28 of 63 trials
+#: (docs/slam-backends.md, docs/results.md).
 RETRY_FEATURE_FACTORS = (1.25, 0.8, 1.5, 0.65)
+
+
+def retry_n_features(n_features: int, j: int) -> int:
+    """ORB features of retry ``j`` (1-based) of a camera tracked with ``n_features``."""
+    factor = RETRY_FEATURE_FACTORS[(j - 1) % len(RETRY_FEATURE_FACTORS)]
+    return max(100, round(int(n_features) * factor))
+
 
 _STATE = {
     "SYSTEM_NOT_READY": "not_initialized",
@@ -364,8 +372,7 @@ def _retry_settings(p: dict[str, Any], j: int) -> dict[str, Any]:
     """The parameters of retry ``j`` (1-based; <= 0: the plain run): another ``n_features``."""
     if j <= 0:
         return p
-    factor = RETRY_FEATURE_FACTORS[(j - 1) % len(RETRY_FEATURE_FACTORS)]
-    return {**p, "n_features": max(100, round(int(p["n_features"]) * factor))}
+    return {**p, "n_features": retry_n_features(int(p["n_features"]), j)}
 
 
 def _misses(track: CameraTrack) -> int:
@@ -435,7 +442,9 @@ class OrbSlam3Backend:
             (i, to_gray(NAME, i, img, width, height))
             for i, img in strided(frames, stride, int(p["trajectory_start"]), every)
         )
+        start = int(p["trajectory_start"])
         held = _HeldFrames(source, float(p["retry_memory_mb"]) * 1e6 if runs > 1 or retries else 0.0)
+        too_long = f"the frames exceed retry_memory_mb ({p['retry_memory_mb']} MB held at most)"
         results: list[CameraTrack] = []
         settings: list[dict[str, Any]] = []
         retry_note = ""
@@ -452,19 +461,14 @@ class OrbSlam3Backend:
             )
             if len(results) < runs:
                 if held.dropped:
-                    retry_note = (
-                        f"1 of {runs} runs: the frames exceed retry_memory_mb "
-                        f"({p['retry_memory_mb']} MB held at most)"
-                    )
+                    retry_note = f"1 of {runs} runs: {too_long}"
                     break
                 continue
-            best_fraction = max(_tracked_from_start(r, int(p["trajectory_start"])) for r in results)
+            best_fraction = max(_tracked_from_start(r, start) for r in results)
             if best_fraction >= float(p["retry_below"]) or j >= retries:
                 break
             if held.dropped:
-                retry_note = (
-                    f"not retried: the frames exceed retry_memory_mb ({p['retry_memory_mb']} MB held at most)"
-                )
+                retry_note = f"not retried: {too_long}"
                 break
         fractions = [float(np.mean(r.state == "ok")) if len(r) else 0.0 for r in results]
         # A stopped retry had missed more frames than the best run: it never has the most ok frames.
@@ -480,9 +484,7 @@ class OrbSlam3Backend:
             "rule": "most frames ok in the map holding the trajectory start; ties: fewest map segments",
             "tracked_fraction": fractions,
             "tracked_fraction_spread": float(np.max(fractions) - np.min(fractions)),
-            "tracked_fraction_from_start": [
-                _tracked_from_start(r, int(p["trajectory_start"])) for r in results
-            ],
+            "tracked_fraction_from_start": [_tracked_from_start(r, start) for r in results],
             "settings": settings,
             "stopped_early": [bool(r.info.get("stopped_early", False)) for r in results],
             "retries_used": max(0, len(results) - runs),

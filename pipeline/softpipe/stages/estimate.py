@@ -561,12 +561,11 @@ def _segment_cost(res: Any, segment: int) -> float:
 
 def _retry_overrides(params: EstimateParams, info: dict[str, Any]) -> dict[str, Any]:
     """ORB-SLAM3 parameters for a kinematic retry: the next feature count after the runs already made."""
-    from softpipe.slam.orbslam3 import DEFAULTS, RETRY_FEATURE_FACTORS
+    from softpipe.slam.orbslam3 import DEFAULTS, retry_n_features
 
     runs = int(((info.get("backend_info") or {}).get("runs") or {}).get("count", 1))
     n0 = int(params.orbslam3.get("n_features", DEFAULTS["n_features"]))
-    factor = RETRY_FEATURE_FACTORS[(runs - 1) % len(RETRY_FEATURE_FACTORS)]
-    return {"n_features": max(100, round(n0 * factor)), "retries": 0, "runs": 1}
+    return {"n_features": retry_n_features(n0, runs), "retries": 0, "runs": 1}
 
 
 def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> EstimateResult:
