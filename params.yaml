@@ -4,7 +4,7 @@ ingest:
   max_gap_s: 0.1          # mocap gaps longer than this make the frames inside them invalid
 estimate:
   backend: orbslam3       # orbslam3 | colmap | replay
-  lambda_R: 0.4           # weight of the rotation term in the projection cost
+  lambda_R: auto          # rotation weight of the projection cost: auto = sqrt(segment length / 1 m); a number (the paper: 0.4) for every segment
   scale: auto             # auto | calibration | kinematics
   bridge_lost: true       # frames SLAM lost: camera rotation from frame-to-frame odometry, fitted on rotation
 evaluate:

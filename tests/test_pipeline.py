@@ -76,6 +76,9 @@ def test_replayed_truth_recovers_the_configuration(tiny_raw: Path, tmp_path: Pat
     assert info["tracked_fraction"] == 1.0
     assert info["scale_source"] == "calibration"
     assert info["scale"] == pytest.approx(1 / s, rel=0.02)
+    # lambda_R auto: 1.0 x sqrt(0.11 m / 1 m) for the one 0.11 m segment
+    projection = json.loads((processed / "estimate.json").read_text())["projection"]
+    assert projection["lambda_R"] == [pytest.approx(0.11**0.5, rel=1e-12)]
 
     shape = pd.read_parquet(processed / "shape.parquet").sort_values("frame")
     q_true = pd.read_parquet(tiny_raw / "tiny" / "truth" / "q.parquet").sort_values("frame")
@@ -316,7 +319,8 @@ def test_poses_the_kinematics_fit_badly_are_tracked_again(
         return CameraTrack("orbslam3", np.arange(n), T, ok, np.full(n, 100), np.zeros(n, int), info={})
 
     monkeypatch.setattr(E, "_run_backend", fake_backend)
-    params = E.EstimateParams(backend="orbslam3", bridge_lost=False, kinematic_retry_cost=0.01)
+    # lambda_R 0.4: the projection's cost is then the retry's test cost (f_t + 0.4 f_R) as well
+    params = E.EstimateParams(backend="orbslam3", bridge_lost=False, kinematic_retry_cost=0.01, lambda_R=0.4)
     result = E.run_estimate(interim, params, tmp_path / "processed")
     retry = result.cameras["tip"]["kinematic_retry"]
     assert len(calls) == 2 and calls[1]["n_features"] == 1250 and calls[1]["retries"] == 0

@@ -183,7 +183,27 @@ def test_reported_cost_is_ft_plus_lambda_fr() -> None:
         np.testing.assert_allclose(res.f_t[:, i], f_t, atol=1e-14)
         np.testing.assert_allclose(res.f_R[:, i], f_R, atol=1e-13)
         np.testing.assert_allclose(res.cost[:, i], f_t + lam * f_R, atol=1e-13)
-    assert res.lambda_R == lam
+    assert res.lambda_R == (lam, lam, lam)
+
+
+@pytest.mark.parametrize("extensible", [True, False])
+def test_per_segment_lambda(extensible: bool) -> None:
+    # Each segment is fitted and costed with its own weight: both solvers agree, the reported cost is
+    # f_t + λ_i f_R per segment, and the first segment (nothing proximal) is what a single weight
+    # λ_1 gives it, while the others differ from that run.
+    robot = make_robot(3, extensible, seed=12)
+    q = smooth_q(robot, 40)
+    T = add_noise(camera_poses(q, robot), 2e-3, 2e-2, seed=8)
+    lams = (0.2, 0.8, 3.0)
+    batched = project(T, robot, lambda_R=lams, method="batched")
+    ref = project(T, robot, lambda_R=list(lams), method="scipy")
+    assert batched.lambda_R == ref.lambda_R == lams
+    assert batched.converged.all() and ref.converged.all()
+    assert np.abs(batched.q - ref.q).max() < 1e-8
+    np.testing.assert_allclose(batched.cost, batched.f_t + np.array(lams) * batched.f_R, atol=1e-13)
+    single = project(T, robot, lambda_R=lams[0])
+    np.testing.assert_allclose(batched.q[:, 0], single.q[:, 0], atol=1e-12)
+    assert np.abs(batched.q[:, 2] - single.q[:, 2]).max() > 1e-5
 
 
 def test_solution_is_a_stationary_point_of_the_least_squares_objective() -> None:
@@ -192,7 +212,7 @@ def test_solution_is_a_stationary_point_of_the_least_squares_objective() -> None
     q = smooth_q(robot, 10)
     T = add_noise(camera_poses(q, robot), 1e-3, 1e-2, seed=6)
     res = project(T, robot)
-    lam = res.lambda_R
+    (lam,) = res.lambda_R
 
     def objective(qq: np.ndarray) -> np.ndarray:
         P = camera_poses(qq, robot)[:, 0]
@@ -293,6 +313,8 @@ def test_bad_pose_array() -> None:
     [
         ({"lambda_R": -0.1}, "lambda_R: expected a finite number >= 0"),
         ({"lambda_R": "x"}, "lambda_R: expected a number >= 0"),
+        ({"lambda_R": [0.4, 0.5]}, r"lambda_R: expected one number or one per segment \(1\), found 2"),
+        ({"lambda_R": [float("nan")]}, "lambda_R: expected a finite number >= 0, found nan"),
         ({"method": "gauss"}, "method: found 'gauss', expected 'batched' or 'scipy'"),
         ({"max_iterations": 0}, "max_iterations: expected an int >= 1, found 0"),
         ({"xtol": 0.0}, r"xtol: expected a number in \[2\.2e-16, 1\), found 0\.0"),

@@ -36,6 +36,7 @@ Units: metres and radians; all poses are 4x4 ``T_a_b`` (docs/conventions.md).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -61,7 +62,8 @@ class ProjectionResult:
     """What :func:`project` returns; N frames, nS segments, nC cameras.
 
     - ``q`` (N, nS, 3): fitted ``(Δx, Δy, δL)`` per segment, m; NaN where untracked.
-    - ``cost`` (N, nS): ``f_t + λ_R f_R`` at the solution (m + λ_R · dimensionless).
+    - ``cost`` (N, nS): ``f_t + λ_R f_R`` at the solution (m + λ_R · dimensionless), with the
+      segment's λ_R (``lambda_R``, one per segment).
     - ``f_t`` (N, nS): translation residual norm, m (NaN for rotation-only frames); ``f_R`` (N, nS):
       rotation residual Frobenius norm.
     - ``rotation_only`` (N, nS) bool: the frame's camera had a rotation but no translation.
@@ -79,7 +81,7 @@ class ProjectionResult:
     iterations: NDArray[np.int64]
     T_S0_C_projected: FloatArray
     method: str
-    lambda_R: float
+    lambda_R: tuple[float, ...]  # per segment, base to tip
 
 
 def segment_cameras(robot: Robot) -> tuple[int, ...]:
@@ -411,7 +413,9 @@ def _fit_scipy(
     return x, converged, nfev
 
 
-def _check_inputs(T_S0_C: ArrayLike, robot: Robot, lambda_R: float, method: str) -> tuple[FloatArray, float]:
+def _check_inputs(
+    T_S0_C: ArrayLike, robot: Robot, lambda_R: float | Sequence[float], method: str
+) -> tuple[FloatArray, tuple[float, ...]]:
     if not isinstance(robot, Robot):
         raise ArgumentError(f"robot: expected a softpipe.kinematics.Robot, found {type(robot).__name__}")
     T = np.asarray(T_S0_C, dtype=np.float64)
@@ -422,21 +426,30 @@ def _check_inputs(T_S0_C: ArrayLike, robot: Robot, lambda_R: float, method: str)
         )
     if np.any(np.isinf(T)):
         raise ArgumentError("T_S0_C: found inf values; expected finite poses, or NaN for untracked frames")
-    try:
-        lam = float(lambda_R)
-    except (TypeError, ValueError) as err:
-        raise ArgumentError(f"lambda_R: expected a number >= 0, found {lambda_R!r}") from err
-    if not math.isfinite(lam) or lam < 0:
-        raise ArgumentError(f"lambda_R: expected a finite number >= 0, found {lambda_R!r}")
+    per_segment = isinstance(lambda_R, Sequence) and not isinstance(lambda_R, str)
+    values = list(lambda_R) if per_segment else [lambda_R] * robot.n_segments  # type: ignore[list-item]
+    if len(values) != robot.n_segments:
+        raise ArgumentError(
+            f"lambda_R: expected one number or one per segment ({robot.n_segments}), found {len(values)}"
+        )
+    lams = []
+    for value in values:
+        try:
+            lam = float(value)
+        except (TypeError, ValueError) as err:
+            raise ArgumentError(f"lambda_R: expected a number >= 0, found {value!r}") from err
+        if not math.isfinite(lam) or lam < 0:
+            raise ArgumentError(f"lambda_R: expected a finite number >= 0, found {value!r}")
+        lams.append(lam)
     if method not in ("batched", "scipy"):
         raise ArgumentError(f"method: found {method!r}, expected 'batched' or 'scipy'")
-    return T, lam
+    return T, tuple(lams)
 
 
 def project(
     T_S0_C: ArrayLike,
     robot: Robot,
-    lambda_R: float = 0.4,
+    lambda_R: float | Sequence[float] = 0.4,
     method: Method = "batched",
     *,
     max_iterations: int = 100,
@@ -448,7 +461,8 @@ def project(
     in S0, m. A pose holding NaN in its rotation marks an untracked frame: that segment and every
     segment distal to it get NaN q and ``converged=False`` for that frame. A pose with a finite
     rotation and NaN translation is fitted on its rotation alone (module doc). ``lambda_R``
-    weighs the rotation residual (eq. 6). ``xtol`` is the relative step tolerance of both
+    weighs the rotation residual (eq. 6): one number for every segment, or one per segment
+    (base to tip). ``xtol`` is the relative step tolerance of both
     solvers: a frame stops when its LM step is below ``xtol (‖q‖ + xtol)`` (MINPACK's test).
     ``max_iterations`` bounds the LM iterations per frame (scipy: 10x as many residual
     evaluations).
@@ -456,7 +470,7 @@ def project(
     Raises ProjectionError when a segment has no camera or several; ArgumentError on a wrong
     shape, inf values, poses that are not rigid transforms, or bad options.
     """
-    T, lam = _check_inputs(T_S0_C, robot, lambda_R, method)
+    T, lams = _check_inputs(T_S0_C, robot, lambda_R, method)
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) or max_iterations < 1:
         raise ArgumentError(f"max_iterations: expected an int >= 1, found {max_iterations!r}")
     if not (isinstance(xtol, int | float) and float(np.finfo(float).eps) <= xtol < 1):
@@ -484,6 +498,7 @@ def project(
     T_S0_base = np.broadcast_to(np.eye(4), (N, 4, 4)).copy()  # T_S0_S(i-1) from the fitted q̂
     for i, seg in enumerate(robot.segments):
         cam = robot.cameras[cams[i]]
+        lam = lams[i]
         valid = valid & tracked[:, cams[i]]
         target = np.full((N, 4, 4), np.nan)
         # eq. (5) with inverse transforms: the measured camera pose in segment i's base frame.
@@ -510,7 +525,7 @@ def project(
                 T_S0_base[idx] @ _arc_transform(q[idx, i], seg.length_m, seg.delta_radius_m, 1.0, False)[0]
             )
     rotation_only = np.isfinite(f_R) & ~np.isfinite(f_t)
-    cost = np.where(rotation_only, 0.0, f_t) + lam * f_R
+    cost = np.where(rotation_only, 0.0, f_t) + np.asarray(lams) * f_R
     return ProjectionResult(
         q=q,
         cost=cost,
@@ -521,7 +536,7 @@ def project(
         iterations=iterations,
         T_S0_C_projected=_projected_poses(q, robot),
         method=method,
-        lambda_R=lam,
+        lambda_R=lams,
     )
 
 

@@ -32,7 +32,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -54,7 +54,13 @@ class EstimateParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     backend: Literal["orbslam3", "colmap", "replay"] = "orbslam3"
-    lambda_R: float = Field(0.4, gt=0, description="weight of the rotation term of the projection cost")
+    lambda_R: Annotated[float, Field(gt=0)] | Literal["auto"] = Field(
+        "auto",
+        description="weight of the rotation term of the projection cost, m per unit of the rotation "
+        "residual: one number for every segment (the paper: 0.4), or auto: lambda_R_1m x sqrt(L / 1 m) "
+        "for a segment of length L",
+    )
+    lambda_R_1m: float = Field(1.0, gt=0, description="auto lambda_R: the weight for a 1 m segment")
     scale: Literal["auto", "calibration", "kinematics"] = Field(
         "auto",
         description="auto: the calibration baseline when trial.yaml gives one, else the kinematics",
@@ -111,7 +117,7 @@ class EstimateParams(BaseModel):
         0.08,
         ge=0,
         description="orbslam3: a camera whose poses the PCC model fits with a mean projection cost above "
-        "this (m + lambda_R rad) is tracked once more with another feature count; the better fit is kept "
+        "this (f_t + 0.4 f_R, m) is tracked once more with another feature count; the better fit is kept "
         "(0: never)",
     )
     backbone_samples: int = Field(20, ge=2, le=200, description="backbone points per segment")
@@ -302,12 +308,28 @@ def _fps(vindex: Any) -> float:
     return float(getattr(vindex, "nominal_fps", None) or 30.0)
 
 
+def segment_lambdas(params: EstimateParams, robot: Any) -> tuple[float, ...]:
+    """The projection's λ_R for each segment of ``robot`` (base to tip).
+
+    ``lambda_R: auto`` weighs a segment of length L with ``lambda_R_1m · sqrt(L / 1 m)``. Replaying
+    the ORB-SLAM3 poses of the 63 paper-sim trials through the projection with fixed weights
+    (docs/method.md, "Choice of λ_R") found the best weight growing with the length: 0.3-0.4 at
+    0.15 m, 0.4-0.6 at 0.30 m, about 1 at 1.00 m. A camera's SLAM translation error grows with the
+    distance it travels, which scales with L, while its rotation error does not, so translation is
+    the less reliable half on a long segment; below 0.3 m the best weight falls more slowly than
+    L would say, and the square root follows both.
+    """
+    if params.lambda_R != "auto":
+        return (float(params.lambda_R),) * len(robot.segments)
+    return tuple(params.lambda_R_1m * math.sqrt(seg.length_m) for seg in robot.segments)
+
+
 def _proximal_q(
     robot: Any,
     camera_index: int,
     s0_poses: dict[str, tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]],
     frames: NDArray[np.int64],
-    lambda_R: float,
+    lambda_R: tuple[float, ...],
 ) -> FloatArray | None:
     """q (N, i, 3) of the segments proximal to camera ``camera_index``'s segment i, fitted to
     the proximal cameras' S0 poses at the same frames (None for a camera on the first segment)."""
@@ -326,7 +348,7 @@ def _proximal_q(
         have = np.array([r >= 0 for r in rows])
         T[have, j] = T_k[[r for r in rows if r >= 0]]
     sub = Robot(segments=tuple(robot.segments[:seg]), cameras=tuple(robot.cameras[k] for k in prox))
-    return project(T, sub, lambda_R=lambda_R).q
+    return project(T, sub, lambda_R=lambda_R[:seg]).q
 
 
 def _frames(video: Path, size: tuple[int, int] | None = None) -> Iterator[tuple[int, np.ndarray]]:
@@ -552,9 +574,15 @@ def _pose_frame(prefix: str, T: FloatArray) -> dict[str, FloatArray]:
     return {prefix + name: out[:, j] for j, name in enumerate(POSE)}
 
 
+#: λ_R of the kinematic retry's test cost: kinematic_retry_cost was chosen from costs at this weight,
+#: so the test stays the same whatever weight the projection fits with.
+RETRY_LAMBDA_R = 0.4
+
+
 def _segment_cost(res: Any, segment: int) -> float:
-    """Mean projection cost of one segment over the frames it was fitted on (NaN: none)."""
-    c = np.asarray(res.cost)[:, segment]
+    """Mean of ``f_t + RETRY_LAMBDA_R f_R`` of one segment over the frames it was fitted on (NaN: none)."""
+    f_t = np.asarray(res.f_t)[:, segment]
+    c = np.where(np.isfinite(f_t), f_t, 0.0) + RETRY_LAMBDA_R * np.asarray(res.f_R)[:, segment]
     c = c[np.isfinite(c)]
     return float(c.mean()) if c.size else math.nan
 
@@ -583,6 +611,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     trial = load_trial(trial_dir)
     spec = trial.spec
     robot = to_robot(spec)
+    lambdas = segment_lambdas(params, robot)
     frames_df, _ = tables.read_table(interim_dir / "frames.parquet", tables.FRAMES)
     warnings: list[str] = []
     cam_info: dict[str, dict[str, Any]] = {}
@@ -708,9 +737,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 )
                 use_calib = False
         if not use_calib:
-            q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), params.lambda_R)
+            q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), lambdas)
             scale, diag = align.scale_from_kinematics(
-                T_slam, robot, ci, tie, q_proximal=q_prox, lambda_R=params.lambda_R
+                T_slam, robot, ci, tie, q_proximal=q_prox, lambda_R=lambdas[robot.cameras[ci].segment]
             )
             source = "kinematics"
             if diag.get("at_bound"):
@@ -830,7 +859,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             close = np.abs(t_c[j] - t_traj) <= 0.5 * period
             T_meas[close, ci] = T_c[j[close]]
         try:
-            res = project(T_meas, robot, lambda_R=params.lambda_R, method=params.projection_method)
+            res = project(T_meas, robot, lambda_R=lambdas, method=params.projection_method)
         except ProjectionError:
             raise
         timings["projection_s"] = time.perf_counter() - t_proj
@@ -946,7 +975,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         "cameras": cam_info,
         "projection": {
             "method": res.method,
-            "lambda_R": res.lambda_R,
+            "lambda_R": list(res.lambda_R),
             "frames": len(frames_traj),
             "frames_projected": int(ok.sum()),
             "converged_fraction": float(np.mean(res.converged)) if res.converged.size else 0.0,
