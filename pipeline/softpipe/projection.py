@@ -426,8 +426,11 @@ def _check_inputs(
         )
     if np.any(np.isinf(T)):
         raise ArgumentError("T_S0_C: found inf values; expected finite poses, or NaN for untracked frames")
-    per_segment = isinstance(lambda_R, Sequence) and not isinstance(lambda_R, str)
-    values = list(lambda_R) if per_segment else [lambda_R] * robot.n_segments  # type: ignore[list-item]
+    values: list[object] = (
+        list(lambda_R)
+        if isinstance(lambda_R, Sequence) and not isinstance(lambda_R, str)
+        else [lambda_R] * robot.n_segments
+    )
     if len(values) != robot.n_segments:
         raise ArgumentError(
             f"lambda_R: expected one number or one per segment ({robot.n_segments}), found {len(values)}"
@@ -435,7 +438,7 @@ def _check_inputs(
     lams = []
     for value in values:
         try:
-            lam = float(value)
+            lam = float(value)  # type: ignore[arg-type]
         except (TypeError, ValueError) as err:
             raise ArgumentError(f"lambda_R: expected a number >= 0, found {value!r}") from err
         if not math.isfinite(lam) or lam < 0:
