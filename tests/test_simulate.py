@@ -238,3 +238,27 @@ def test_errors_of_other_modules_name_the_trial(tmp_path: Path) -> None:
     with pytest.raises(SimulationError, match=r"trial small: crf: expected 0..51, found 99"):
         run_simulate("demo", tmp_path, plans=[plan])
     assert list(tmp_path.iterdir()) == []
+
+
+def test_drops_never_hit_the_straight_start_t0() -> None:
+    # The same draws as before the rule, except that a drop on t0 moves to the next kept frame.
+    from softpipe.stages.simulate import _Timeline
+
+    plan = paper_sim(0)[0]
+    m = plan.motion
+    n, t0 = m.n_frames, m.calib_frames
+    moved = 0
+    for seed in range(400):
+        ref = np.random.default_rng(seed)
+        ref.normal(0.0, 5e-5, n)
+        drawn = set(ref.choice(np.arange(10, n - 10), plan.dropped_frames, replace=False).tolist())
+        kept = set(_Timeline(plan, np.random.default_rng(seed)).frame_ids.tolist())
+        assert t0 in kept
+        dropped = set(range(n)) - kept
+        assert len(dropped) == plan.dropped_frames
+        if t0 in drawn:
+            moved += 1
+            assert dropped == (drawn - {t0}) | {min(set(range(t0 + 1, n)) - drawn)}
+        else:
+            assert dropped == drawn
+    assert moved > 0  # the rule was exercised
