@@ -237,6 +237,51 @@ def test_failed_estimate_is_reported_not_crashed(tmp_path: Path) -> None:
     assert "upstream estimate: never initialised" in (tmp_path / "rep" / "index.html").read_text()
 
 
+def test_frames_dropped_just_before_t0_are_warned_about(tiny_raw: Path, tmp_path: Path) -> None:
+    from softpipe.sources import tables
+    from softpipe.sources.trajectory import Trajectory, write_tum
+    from softpipe.stages.estimate import EstimateParams, run_estimate
+    from softpipe.stages.ingest import IngestParams, run_ingest
+
+    interim = tmp_path / "interim"
+    run_ingest(tiny_raw / "tiny", IngestParams(), interim)
+    truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
+    frames = pd.read_parquet(interim / "frames.parquet").sort_values("frame")
+    tum = tmp_path / "tip.tum"
+    t_cam = frames["t_camera_ns"].to_numpy()[truth["frame"].to_numpy()]
+    write_tum(tum, Trajectory(t_cam, transform_from_pose7(truth[POSE].to_numpy())))
+    params = EstimateParams(backend="replay", replay={"tip": str(tum)})
+
+    def warned(out: str) -> list[str]:
+        doc = json.loads((tmp_path / out / "estimate.json").read_text())
+        return [w for w in doc["warnings"] if "dropped just before t0" in w]
+
+    run_estimate(interim, params, tmp_path / "clean")
+    assert warned("clean") == []
+    frames.loc[frames["frame"] == 30, "dropped_before"] = 2  # t0 = 30: the calibration move is 0..29
+    tables.write_table(interim / "frames.parquet", tables.FRAMES, frames)
+    run_estimate(interim, params, tmp_path / "gap")
+    assert warned("gap") == [
+        "camera tip: 2 frame(s) dropped just before t0 (frame 30); if the robot had begun to bend by "
+        "then, S0 is tied to a pose that is not straight"
+    ]
+
+
+def test_segment_lambdas_follow_the_length_or_the_number_given() -> None:
+    from softpipe.kinematics import Camera, Robot, Segment
+    from softpipe.stages.estimate import EstimateParams, segment_lambdas
+
+    segs = tuple(Segment(f"s{i}", L, 0.01) for i, L in enumerate((0.15, 0.30, 1.00)))
+    robot = Robot(segs, tuple(Camera(f"c{i}", i, seg.length_m) for i, seg in enumerate(segs)))
+    assert segment_lambdas(EstimateParams(), robot) == pytest.approx((0.3873, 0.5477, 1.0), abs=1e-4)
+    assert segment_lambdas(EstimateParams(lambda_R_1m=2.0), robot) == pytest.approx(
+        (0.7746, 1.0954, 2.0), abs=1e-4
+    )
+    assert segment_lambdas(EstimateParams(lambda_R=0.4), robot) == (0.4, 0.4, 0.4)
+    with pytest.raises(ValueError, match="greater than 0"):
+        EstimateParams(lambda_R=0.0)
+
+
 def test_three_segments_replayed_truth_recover_every_segment(tmp_path: Path) -> None:
     """Three segments, three cameras: Algorithm 1 base to tip recovers each segment's q."""
     from scipy.spatial.transform import Rotation

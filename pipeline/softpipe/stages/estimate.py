@@ -638,6 +638,12 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         if note:
             cam_w.append(f"camera {cam.name}: {note}")
         t0 = cam.calibration.last_frame + 1 if cam.calibration is not None else 0
+        gap = fdf["dropped_before"].to_numpy()[t0] if 0 < t0 < len(fdf) else 0
+        if gap:
+            cam_w.append(
+                f"camera {cam.name}: {int(gap)} frame(s) dropped just before t0 (frame {t0}); if the "
+                "robot had begun to bend by then, S0 is tied to a pose that is not straight"
+            )
         size = _slam_size(vindex.width, vindex.height, params.slam_max_width)
         if size is not None:
             # ORB-SLAM3 is tuned for VGA-class images: at 1080p its fixed feature budget spreads over
