@@ -53,18 +53,57 @@ def test_kabsch_recovers_a_rotation() -> None:
     assert np.linalg.det(kabsch_rotation(a, -b)) == pytest.approx(1.0)
 
 
-def test_relative_rotations_match_the_warps() -> None:
+@pytest.mark.parametrize("pair_model", ["rotation", "essential"])
+def test_relative_rotations_match_the_warps(pair_model: str) -> None:
     tex = texture()
     R_seq = turning_sequence(12)
     frames = [view(tex, R) for R in R_seq]
-    rel = relative_rotations(frames, K, np.zeros(5))
+    rel = relative_rotations(frames, K, np.zeros(5), pair_model=pair_model)
     assert np.isnan(rel.R[0]).all() and rel.inliers[0] == 0
     assert rel.measured[1:].all() and (rel.inliers[1:] >= 50).all()
     truth = np.einsum("nij,nkj->nik", R_seq[1:], R_seq[:-1])  # R_{C_k C_{k-1}} = R_k R_{k-1}^T
     err = rotation_angle(np.einsum("nji,njk->nik", rel.R[1:], truth))
-    # Sub-pixel tracking at f = 260 px: well below a milliradian per pair.
-    assert err.max() < 1e-3
-    assert np.nanmax(rel.residual_rad[1:]) < 2e-3
+    # Sub-pixel tracking at f = 260 px: well below a milliradian per pair. Without translation the
+    # essential matrix is degenerate and its rotation noisier (still within 3 mrad).
+    assert np.median(err) < 1e-3
+    assert err.max() < (1e-3 if pair_model == "rotation" else 3e-3)
+    assert np.nanmax(rel.residual_rad[1:]) < (2e-3 if pair_model == "rotation" else 3e-3)
+
+
+def two_plane_view(tex: np.ndarray, R_C_ref: np.ndarray, c_ref: np.ndarray, near_m: float) -> np.ndarray:
+    """A camera at ``c_ref`` (reference frame, m) turned by R_C_ref: the left half of the image sees
+    the texture as a wall ``near_m`` in front of the reference camera, the right half at infinity."""
+    K_tex = K.copy()
+    K_tex[0, 2] += W
+    K_tex[1, 2] += H
+    t = -R_C_ref @ c_ref
+    n = np.array([0.0, 0.0, 1.0])
+    near = K @ (R_C_ref + np.outer(t, n) / near_m) @ np.linalg.inv(K_tex)
+    far = K @ R_C_ref @ np.linalg.inv(K_tex)
+    img = np.asarray(cv2.warpPerspective(tex, far, (W, H), flags=cv2.INTER_LINEAR))
+    img[:, : W // 2] = cv2.warpPerspective(texture(7), near, (W, H), flags=cv2.INTER_LINEAR)[:, : W // 2]
+    return img
+
+
+def test_the_essential_model_separates_translation_from_rotation() -> None:
+    # 1.5 cm a frame sideways past a wall 1 m away while turning: the rotation-only fit reads the
+    # wall's parallax (~15 mrad) as rotation; the essential matrix's rotation does not.
+    tex = texture()
+    n = 10
+    R_seq = Rotation.from_rotvec(0.3 * Rotation.from_matrix(turning_sequence(n)).as_rotvec()).as_matrix()
+    c = np.stack([np.arange(n) * 0.015, np.zeros(n), np.zeros(n)], axis=1)
+    frames = [two_plane_view(tex, R, ci, 1.0) for R, ci in zip(R_seq, c, strict=True)]
+    truth = np.einsum("nij,nkj->nik", R_seq[1:], R_seq[:-1])
+    errors = {}
+    for pair_model in ("rotation", "essential"):
+        rel = relative_rotations(frames, K, np.zeros(5), pair_model=pair_model)
+        assert rel.measured[1:].all()
+        errors[pair_model] = rotation_angle(np.einsum("nji,njk->nik", rel.R[1:], truth))
+        assert rel.essential is not None
+        assert rel.essential[1:].all() if pair_model == "essential" else not rel.essential.any()
+    assert np.median(errors["rotation"]) > 3e-3
+    assert np.median(errors["essential"]) < 0.25 * np.median(errors["rotation"])
+    assert errors["essential"].max() < 2e-3
 
 
 def test_a_turn_faster_than_the_pyramid_reaches_is_tracked_from_the_last_rotation() -> None:
@@ -104,6 +143,8 @@ def test_unmatched_pair_is_left_unmeasured() -> None:
 
 
 def test_relative_rotations_bad_input() -> None:
+    with pytest.raises(ArgumentError, match="pair_model: expected 'rotation' or 'essential', found 'affine'"):
+        relative_rotations([], K, np.zeros(5), pair_model="affine")
     with pytest.raises(ArgumentError, match="3x3 camera matrix"):
         relative_rotations([], np.eye(2), np.zeros(5))
     with pytest.raises(ArgumentError, match="grayscale"):

@@ -13,7 +13,13 @@ differ by a rotation, ``b_k = R_{C_k C_{k-1}} b_{k-1}``.
 with a forward-backward check, undistorted to bearings (``cv2.undistortPoints``), outliers
 rejected by a RANSAC homography on the normalised points (``cv2.findHomography``, which is the
 rotation itself when the translation is negligible), and the rotation fitted to the inlier
-bearings in closed form (Kabsch / orthogonal Procrustes, by SVD).
+bearings in closed form (Kabsch / orthogonal Procrustes, by SVD). With ``pair_model="essential"``
+the rotation is then taken from the essential matrix of all the forward-backward-checked tracks
+(``cv2.findEssentialMat`` with USAC_ACCURATE, ``cv2.decomposeEssentialMat``), when it lies within
+``ESSENTIAL_MAX_RAD`` of the rotation-only fit: the rotation-only model reads the parallax of the
+camera's translation as rotation (a bias of ~5-12 mrad a pair on a 1 m robot in the paper-sim
+scenes), which the two-view model separates out; a decomposition that falls further from the
+rotation-only fit is not used (of E's twisted pair the rotation nearer that fit is taken).
 
 :func:`bridge_rotations` fills the frames SLAM did not pose: each gap is chained from the
 anchors on its sides (SLAM-posed frames, or the known straight-robot pose at t0), and a gap
@@ -57,12 +63,15 @@ class RelativeRotations:
     - ``residual_rad`` (N,) float: RMS angle between the fitted and the observed bearings.
     - ``predicted`` (N,) bool: pairs measured only on a second try, with the tracker started where
       the last measured rotation carries the corners (a turn faster than the image pyramid reaches).
+    - ``essential`` (N,) bool: pairs whose rotation came from the essential matrix
+      (``pair_model="essential"``).
     """
 
     R: FloatArray
     inliers: NDArray[np.int64]
     residual_rad: FloatArray
     predicted: NDArray[np.bool_] | None = None
+    essential: NDArray[np.bool_] | None = None
 
     @property
     def measured(self) -> NDArray[np.bool_]:
@@ -106,6 +115,38 @@ def _predict(
     return np.ascontiguousarray(px.reshape(-1, 1, 2), dtype=np.float32)
 
 
+#: Largest angle between the essential matrix's rotation and the rotation-only fit of a pair for
+#: the former to be used (rad): the rotation-only bias stays below ~40 mrad a pair in the studies.
+ESSENTIAL_MAX_RAD = 0.05
+
+
+def _essential_rotation(
+    a: FloatArray, b: FloatArray, R: FloatArray, f: float, px: float
+) -> FloatArray | None:
+    """The rotation of the essential matrix of bearings ``a`` -> ``b`` (m, 3), or None when it
+    cannot be fitted or lies more than ESSENTIAL_MAX_RAD from ``R``."""
+    xa = np.ascontiguousarray(a[:, :2] / a[:, 2:])
+    xb = np.ascontiguousarray(b[:, :2] / b[:, 2:])
+    E, mask = cv2.findEssentialMat(
+        xa, xb, focal=1.0, pp=(0.0, 0.0), method=cv2.USAC_ACCURATE, prob=0.999, threshold=px / f
+    )
+    if E is None or E.shape[0] < 3 or mask is None or int(mask.sum()) < 8:
+        return None
+    # Of E's two rotations (a twisted pair, pi apart about the baseline) the one near the rotation-only
+    # fit; recoverPose's cheirality test cannot choose when most points are far (near infinite depth).
+    R1, R2, _ = cv2.decomposeEssentialMat(E[:3])
+    R_e: FloatArray = min(
+        (np.asarray(Rc, dtype=np.float64) for Rc in (R1, R2)), key=lambda Rc: _angle(Rc.T @ R)
+    )
+    if not np.all(np.isfinite(R_e)) or _angle(R_e.T @ R) > ESSENTIAL_MAX_RAD:
+        return None
+    return R_e
+
+
+def _angle(R: FloatArray) -> float:
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def _pair_rotation(
     prev: NDArray[np.uint8],
     img: NDArray[np.uint8],
@@ -119,9 +160,11 @@ def _pair_rotation(
     fb_max_px: float,
     ransac_px: float,
     min_inliers: int,
-) -> tuple[FloatArray, int, float]:
-    """``(R, inliers, residual)`` of one frame pair from corners ``p0`` of ``prev`` (NaN, 0, NaN
-    when fewer than ``min_inliers`` consistent tracks), KLT started at ``guess`` when given."""
+    essential_px: float | None = None,
+) -> tuple[FloatArray, int, float, bool]:
+    """``(R, inliers, residual, from_essential)`` of one frame pair from corners ``p0`` of ``prev``
+    (NaN, 0, NaN, False when fewer than ``min_inliers`` consistent tracks), KLT started at
+    ``guess`` when given; ``essential_px`` set: the essential matrix's rotation where usable."""
     nan3 = np.full((3, 3), np.nan)
     if guess is None:
         p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, p0, None, **lk)  # type: ignore[call-overload]
@@ -133,7 +176,7 @@ def _pair_rotation(
     ok = (st.reshape(-1) == 1) & (st_b.reshape(-1) == 1)
     ok &= np.linalg.norm((pb - p0).reshape(-1, 2), axis=1) < fb_max_px
     if int(ok.sum()) < min_inliers:
-        return nan3, 0, np.nan
+        return nan3, 0, np.nan, False
     a = _bearings(p0.reshape(-1, 2)[ok], K, dist, model)
     b = _bearings(p1.reshape(-1, 2)[ok], K, dist, model)
     # The homography of normalised points is the rotation when translation is negligible;
@@ -141,11 +184,14 @@ def _pair_rotation(
     _, mask = cv2.findHomography(a[:, :2] / a[:, 2:], b[:, :2] / b[:, 2:], cv2.RANSAC, ransac_px / f)
     keep = mask.reshape(-1).astype(bool) if mask is not None else np.zeros(len(a), bool)
     if int(keep.sum()) < min_inliers:
-        return nan3, 0, np.nan
+        return nan3, 0, np.nan, False
     R = kabsch_rotation(a[keep], b[keep])
+    R_e = _essential_rotation(a, b, R, f, essential_px) if essential_px is not None else None
+    if R_e is not None:
+        R = R_e
     err = np.einsum("ij,ij->i", b[keep], a[keep] @ R.T)
     res = float(np.sqrt(np.mean(np.arccos(np.clip(err, -1.0, 1.0)) ** 2)))
-    return R, int(keep.sum()), res
+    return R, int(keep.sum()), res, R_e is not None
 
 
 def relative_rotations(
@@ -158,11 +204,15 @@ def relative_rotations(
     min_inliers: int = 25,
     fb_max_px: float = 1.0,
     ransac_px: float = 1.5,
+    pair_model: str = "rotation",
+    essential_px: float = 1.0,
 ) -> RelativeRotations:
     """Measure the rotation between each pair of consecutive grayscale frames (see module doc).
 
     ``K`` (3, 3) and ``dist`` are the intrinsics at the frames' resolution (``model`` "radtan" or
     "equidistant"). A pair with fewer than ``min_inliers`` consistent feature tracks is left NaN.
+    ``pair_model``: "rotation" (the rotation-only fit) or "essential" (the essential matrix's
+    rotation where it agrees with it, RANSAC threshold ``essential_px``).
     """
     K = np.asarray(K, dtype=np.float64)
     dist = np.asarray(dist, dtype=np.float64).reshape(-1)
@@ -170,6 +220,9 @@ def relative_rotations(
         raise ArgumentError(f"K: expected a 3x3 camera matrix, found shape {K.shape}")
     if model not in ("radtan", "equidistant"):
         raise ArgumentError(f"model: expected 'radtan' or 'equidistant', found {model!r}")
+    if pair_model not in ("rotation", "essential"):
+        raise ArgumentError(f"pair_model: expected 'rotation' or 'essential', found {pair_model!r}")
+    ess_px = essential_px if pair_model == "essential" else None
     f = float(np.sqrt(K[0, 0] * K[1, 1]))
     Rs: list[FloatArray] = []
     inliers: list[int] = []
@@ -178,6 +231,7 @@ def relative_rotations(
     prev: NDArray[np.uint8] | None = None
     last: FloatArray | None = None  # the last measured rotation
     predicted: list[bool] = []
+    from_essential: list[bool] = []
     lk = {
         "winSize": (21, 21),
         "maxLevel": 3,
@@ -192,27 +246,29 @@ def relative_rotations(
             inliers.append(0)
             residuals.append(np.nan)
             predicted.append(False)
+            from_essential.append(False)
             prev = img
             continue
-        R, n_in, res, second = nan3, 0, np.nan, False
+        R, n_in, res, second, ess = nan3, 0, np.nan, False, False
         corners = cv2.goodFeaturesToTrack(prev, maxCorners=max_corners, qualityLevel=0.01, minDistance=8)
         if corners is not None and len(corners) >= min_inliers:
             p0 = np.ascontiguousarray(corners, dtype=np.float32)
-            R, n_in, res = _pair_rotation(
-                prev, img, p0, None, K, dist, model, lk, f, fb_max_px, ransac_px, min_inliers
+            R, n_in, res, ess = _pair_rotation(
+                prev, img, p0, None, K, dist, model, lk, f, fb_max_px, ransac_px, min_inliers, ess_px
             )
             if n_in == 0 and last is not None:
                 # A fast turn moves the image further than the pyramid reaches (KLT starts from zero
                 # motion): start it where the last measured rotation would carry the corners.
                 guess = _predict(p0.reshape(-1, 2).astype(np.float64), last, K, dist, model)
                 if guess is not None:
-                    R, n_in, res = _pair_rotation(
-                        prev, img, p0, guess, K, dist, model, lk, f, fb_max_px, ransac_px, min_inliers
+                    R, n_in, res, ess = _pair_rotation(
+                        prev, img, p0, guess, K, dist, model, lk, f, fb_max_px, ransac_px, min_inliers, ess_px
                     )
                     second = n_in > 0
         if n_in:
             last = R
         predicted.append(second)
+        from_essential.append(ess)
         Rs.append(R)
         inliers.append(n_in)
         residuals.append(res)
@@ -222,6 +278,7 @@ def relative_rotations(
         inliers=np.array(inliers, dtype=np.int64),
         residual_rad=np.array(residuals, dtype=np.float64),
         predicted=np.array(predicted, dtype=bool),
+        essential=np.array(from_essential, dtype=bool),
     )
 
 

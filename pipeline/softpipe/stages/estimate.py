@@ -113,6 +113,11 @@ class EstimateParams(BaseModel):
     bridge_min_inliers: int = Field(
         25, ge=8, description="rotation odometry: consistent tracks needed to measure a frame pair"
     )
+    bridge_pair_model: Literal["rotation", "essential"] = Field(
+        "rotation",
+        description="rotation odometry: a frame pair's rotation from the rotation-only fit, or from the "
+        "essential matrix where it agrees with it (separates the translation's parallax)",
+    )
     kinematic_retry_cost: float = Field(
         0.08,
         ge=0,
@@ -409,6 +414,7 @@ def _odometry(
         intr.model,
         max_corners=params.bridge_max_corners,
         min_inliers=params.bridge_min_inliers,
+        pair_model=params.bridge_pair_model,
     )
     if len(rel.R) != n - t0:
         raise SlamError(f"{video}: decoded {len(rel.R) + t0} frames for rotation odometry, the index has {n}")
@@ -421,6 +427,7 @@ def _odometry(
         "pairs_measured": int(measured.sum()),
         "pairs_filled": int(filled[1:].sum()),
         "pairs_measured_from_prediction": int(rel.predicted[1:].sum()) if rel.predicted is not None else 0,
+        "pairs_essential": int(rel.essential[1:].sum()) if rel.essential is not None else 0,
         "median_inliers": float(np.median(rel.inliers[1:][measured])) if measured.any() else 0.0,
         "median_residual_rad": float(np.nanmedian(rel.residual_rad[1:])) if measured.any() else None,
     }
