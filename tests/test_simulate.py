@@ -241,7 +241,7 @@ def test_errors_of_other_modules_name_the_trial(tmp_path: Path) -> None:
 
 
 def test_drops_never_hit_the_straight_start_t0() -> None:
-    # The same draws as before the rule, except that a drop on t0 moves to the next kept frame.
+    # The same draws as before the rule, except that a drop on t0 moves to the last kept frame before it.
     from softpipe.stages.simulate import _Timeline
 
     plan = paper_sim(0)[0]
@@ -258,7 +258,7 @@ def test_drops_never_hit_the_straight_start_t0() -> None:
         assert len(dropped) == plan.dropped_frames
         if t0 in drawn:
             moved += 1
-            assert dropped == (drawn - {t0}) | {min(set(range(t0 + 1, n)) - drawn)}
+            assert dropped == (drawn - {t0}) | {max(set(range(10, t0)) - drawn)}
         else:
             assert dropped == drawn
     assert moved > 0  # the rule was exercised

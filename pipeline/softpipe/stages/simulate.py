@@ -135,11 +135,15 @@ class _Timeline:
         if plan.dropped_frames and n > 20 + 2 * plan.dropped_frames:
             # Drops never hit the first or last 10 frames (the recording starts and ends clean), nor
             # t0: the trial declares its first frame after the calibration move as the straight
-            # start (the contract), so a drop there moves to the next frame that is kept.
+            # start (the contract), so a drop there moves to the last kept frame before it (the
+            # robot rests straight there too).
             drops = rng.choice(np.arange(10, n - 10), plan.dropped_frames, replace=False)
             t0 = m.calib_frames
             if m.calib_frames > 0 and t0 in drops:
-                drops[drops == t0] = min(set(range(t0 + 1, n - 10)) - set(drops.tolist()))
+                earlier = set(range(10, t0)) - set(drops.tolist())
+                drops[drops == t0] = (
+                    max(earlier) if earlier else min(set(range(t0 + 1, n - 10)) - set(drops.tolist()))
+                )
             keep[drops] = False
         self.frame_ids = np.flatnonzero(keep)  # motion frame index of each written frame
         self.t_camera_ns = (np.round(tau[keep] * 1e6) * 1000).astype(np.int64)
