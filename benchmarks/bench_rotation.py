@@ -1,6 +1,7 @@
 """Speed and accuracy of the rotation-only odometry that bridges frames SLAM lost (JSON on stdout).
 
     python benchmarks/bench_rotation.py [--trial sim_traj1_L015_p0] [--sizes 640x480,960x540] [--repeat 2]
+        [--pair-models rotation,essential]
 
 Renders one paper-sim trial (default: a 0.15 m robot, where ORB-SLAM3 loses its track) at each
 size with the preset's field of view, decodes its video to gray once (timed apart), and times
@@ -31,11 +32,11 @@ from softpipe.sources.video import iter_frames
 from softpipe.stages.simulate import write_trial
 
 
-def run(trial: str, width: int, height: int, repeat: int, work: Path) -> dict[str, object]:
+def run(trial: str, width: int, height: int, repeat: int, work: Path, pair_model: str) -> dict[str, object]:
     plan = next(p for p in study_plans("paper-sim", 0) if p.name == trial)
     cam = plan.camera.resized(width, height)
     plan = dataclasses.replace(plan, name=f"{trial}_{width}x{height}", camera=cam)
-    raw = write_trial(plan, work)
+    raw = work / plan.name if (work / plan.name).is_dir() else write_trial(plan, work)
     t0 = plan.motion.calib_frames
     intr = read_intrinsics(raw / "intrinsics.yaml")
     start = time.perf_counter()
@@ -46,7 +47,7 @@ def run(trial: str, width: int, height: int, repeat: int, work: Path) -> dict[st
     rel = None
     for _ in range(repeat):
         start = time.perf_counter()
-        rel = relative_rotations(traj, intr.K, intr.dist, intr.model)
+        rel = relative_rotations(traj, intr.K, intr.dist, intr.model, pair_model=pair_model)
         best = min(best, time.perf_counter() - start)
     assert rel is not None
     truth = pd.read_parquet(raw / "truth" / "camera_poses.parquet").sort_values("frame")
@@ -67,6 +68,7 @@ def run(trial: str, width: int, height: int, repeat: int, work: Path) -> dict[st
     return {
         "trial": trial,
         "size": f"{width}x{height}",
+        "pair_model": pair_model,
         "frames": n,
         "decode_s": round(decode_s, 3),
         "decode_frames_per_s": round(len(frames) / decode_s, 1),
@@ -93,13 +95,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trial", default="sim_traj1_L015_p0")
     ap.add_argument("--sizes", default="640x480,960x540")
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--pair-models", default="rotation", help="comma-separated: rotation, essential")
     a = ap.parse_args(argv)
     load_before = [round(x, 2) for x in os.getloadavg()]
     with tempfile.TemporaryDirectory(prefix="bench_rotation_") as tmp:
         results = []
         for size in a.sizes.split(","):
             w, h = (int(v) for v in size.split("x"))
-            results.append(run(a.trial, w, h, a.repeat, Path(tmp)))
+            for pair_model in a.pair_models.split(","):
+                results.append(run(a.trial, w, h, a.repeat, Path(tmp), pair_model))
     doc = {
         "benchmark": "rotation odometry",
         "cpus": os.cpu_count(),

@@ -114,7 +114,7 @@ class EstimateParams(BaseModel):
         25, ge=8, description="rotation odometry: consistent tracks needed to measure a frame pair"
     )
     bridge_pair_model: Literal["rotation", "essential"] = Field(
-        "rotation",
+        "essential",
         description="rotation odometry: a frame pair's rotation from the rotation-only fit, or from the "
         "essential matrix where it agrees with it (separates the translation's parallax)",
     )
