@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
 from softpipe.errors import ArgumentError
+from softpipe.geometry import rotation_angle
 
 FloatArray = NDArray[np.float64]
 
@@ -136,15 +137,11 @@ def _essential_rotation(
     # fit; recoverPose's cheirality test cannot choose when most points are far (near infinite depth).
     R1, R2, _ = cv2.decomposeEssentialMat(E[:3])
     R_e: FloatArray = min(
-        (np.asarray(Rc, dtype=np.float64) for Rc in (R1, R2)), key=lambda Rc: _angle(Rc.T @ R)
+        (np.asarray(Rc, dtype=np.float64) for Rc in (R1, R2)), key=lambda Rc: float(rotation_angle(Rc.T @ R))
     )
-    if not np.all(np.isfinite(R_e)) or _angle(R_e.T @ R) > ESSENTIAL_MAX_RAD:
+    if not np.all(np.isfinite(R_e)) or float(rotation_angle(R_e.T @ R)) > ESSENTIAL_MAX_RAD:
         return None
     return R_e
-
-
-def _angle(R: FloatArray) -> float:
-    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
 
 
 def _pair_rotation(
