@@ -7,6 +7,7 @@ estimate:
   lambda_R: auto          # rotation weight of the projection cost: auto = sqrt(segment length / 1 m); a number (the paper: 0.4) for every segment
   scale: auto             # auto | calibration | kinematics
   bridge_lost: true       # frames SLAM lost: camera rotation from frame-to-frame odometry, fitted on rotation
+  bridge_pair_model: essential  # each frame pair's rotation: essential (from its essential matrix) | rotation (rotation-only fit)
 evaluate:
   rpe_delta_frames: 1     # RPE step
   snapshots: 4            # instants of the 3-D shape figure
