@@ -36,15 +36,10 @@ import pandas as pd
 
 from softpipe.errors import ConfigError
 from softpipe.geometry import transform_from_pose7
-from study import parse_sets  # benchmarks/ is on the path when this script runs
+from softpipe.stages.estimate import POSE
+from study import PAPER_SIM, parse_sets  # benchmarks/ is on the path when this script runs
 
-#: The seed paper's Table II, mean e_t after projection [%] per (trajectory, L0 in cm).
-PAPER_TABLE_II = {
-    ("traj1", 15): 0.4, ("traj1", 30): 2.0, ("traj1", 100): 1.0,
-    ("traj2", 15): 0.7, ("traj2", 30): 0.7, ("traj2", 100): 0.6,
-    ("traj3", 15): 2.0, ("traj3", 30): 0.5, ("traj3", 100): 2.0,
-}  # fmt: skip
-SLAM_POSE = ["slam_tx", "slam_ty", "slam_tz", "slam_qw", "slam_qx", "slam_qy", "slam_qz"]
+SLAM_POSE = [f"slam_{c}" for c in POSE]  # slam.parquet's pose in the SLAM frame
 
 
 def write_replay_files(slam_parquet: Path, frames_parquet: Path, out: Path) -> dict[str, str]:
@@ -131,7 +126,7 @@ def cells(records: list[dict[str, Any]], n_variants: int) -> list[dict[str, Any]
                 "trajectory": key[0],
                 "length_m": key[1] / 100,
                 "trials": len(rows),
-                "paper": PAPER_TABLE_II.get(key),
+                "paper": PAPER_SIM.get((key[0], key[1] / 100), {}).get("e_t", (None, None))[1],
                 "study": mean([_mean_projected(r["study"]) for r in rows]),
                 "variants": [
                     mean([_mean_projected(r["variants"][k]) for r in rows]) for k in range(n_variants)
