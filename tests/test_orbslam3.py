@@ -165,6 +165,9 @@ def test_settings_yaml_reads_back_in_opencv(tmp_path: Path) -> None:
         ({"runs": 0}, ArgumentError, r"runs: found 0; expected an integer >= 1"),
         ({"fps": 0}, ArgumentError, r"fps: found 0; expected > 0\.0"),
         ({"stride": 0}, ArgumentError, r"stride: found 0; expected an integer >= 1"),
+        ({"init_parallax_deg": -1}, ArgumentError, r"init_parallax_deg: found -1; expected 0 \(off\) to 45"),
+        ({"init_near_m": 0}, ArgumentError, r"init_near_m: found 0; expected a distance > 0"),
+        ({"calibration_baseline_m": -0.05}, ArgumentError, r"calibration_baseline_m: found -0.05"),
     ],
 )
 def test_bad_params(params: dict[str, object], error: type[Exception], match: str) -> None:
@@ -430,6 +433,68 @@ def test_stride_feeds_every_other_frame_from_the_trajectory_start(monkeypatch: p
     assert np.allclose(tr.T_slam_C[1:8], _screw(np.arange(1, 8)), atol=1e-12)
     text = O.settings_yaml(320, 240, intrinsics(320, 240).K, np.zeros(4), {**O.DEFAULTS, "stride": 3})
     assert "Camera.fps: 10.0" in text  # the rate of the frames ORB-SLAM3 sees
+
+
+def _shifted(shift_px: float, width: int = 320, height: int = 240) -> NDArray[np.uint8]:
+    """A photograph (scikit-image) moved right by ``shift_px`` (sub-pixel, bilinear)."""
+    tex = _textures()[0]
+    M = np.array([[1.0, 0.0, 40.0 + shift_px], [0.0, 1.0, 40.0]])
+    return cv2.warpAffine(tex, M, (width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def test_feature_drift_is_the_shift_of_the_image() -> None:
+    drift = O._FeatureDrift(_shifted(0.0))
+    moved = [drift.update(_shifted(1.5 * k)) for k in range(1, 11)]
+    assert all(m is not None for m in moved)
+    assert np.allclose(moved, 1.5 * np.arange(1, 11), atol=0.1)
+
+
+def _record_fed(monkeypatch: pytest.MonkeyPatch) -> list[list[int]]:
+    seen: list[list[int]] = []
+
+    def run_once(self: object, frames: object, *args: object) -> CameraTrack:
+        idx = [i for i, _ in frames]  # type: ignore[attr-defined]
+        seen.append(idx)
+        n = len(idx)
+        return CameraTrack(
+            "orbslam3", np.array(idx), _screw(np.array(idx)), np.full(n, "ok"), np.full(n, 50), np.zeros(n),
+            info={"map_segments": 1},
+        )
+
+    monkeypatch.setattr(O.OrbSlam3Backend, "_run_once", run_once)
+    return seen
+
+
+@pytest.mark.parametrize(
+    ("params", "skipped"),
+    [
+        # 3 px a frame up to frame 20 (60 px), f = 228.5 px: 4 deg is 16.0 px, reached at frame 6;
+        # a 5 cm move that shifts the image 60 px puts the scene 0.19 m away (near)
+        ({"calibration_baseline_m": 0.05}, [1, 2, 3, 4, 5]),
+        ({"calibration_baseline_m": 0.05, "init_parallax_deg": 6.0}, list(range(1, 9))),  # 24.02 px: frame 9
+        ({"calibration_baseline_m": 1.0}, []),  # 3.8 m away: far, every frame fed
+        ({"calibration_baseline_m": 0.05, "init_parallax_deg": 0.0}, []),  # off
+        ({}, []),  # no calibration move length
+        ({"calibration_baseline_m": 0.05, "init_parallax_deg": 20.0}, []),  # 83 px: never reached
+    ],
+)
+def test_wide_start_feeds_the_first_frame_then_the_first_moved_far_enough_in_a_near_scene(
+    monkeypatch: pytest.MonkeyPatch, params: dict[str, Any], skipped: list[int]
+) -> None:
+    seen = _record_fed(monkeypatch)
+    frames = [(i, _shifted(3.0 * min(i, 20))) for i in range(40)]
+    intr = intrinsics(320, 240)
+    tr = O.OrbSlam3Backend().run(frames, intr, {"trajectory_start": 30, "init_margin_frames": 5, **params})
+    assert seen == [[i for i in range(40) if i not in skipped]]
+    assert len(tr) == 40 and tr.frame.tolist() == list(range(40))
+    info = tr.info["wide_start"]
+    assert info["used"] == bool(skipped) and info["skipped_frames"] == len(skipped)
+    if skipped:
+        assert info["second_frame"] == skipped[-1] + 1
+        assert info["scene_depth_m"] == pytest.approx(intr.K[0, 0] * 0.05 / 60.0, rel=0.01)
+        assert tr.state[skipped].tolist() == ["not_initialized"] * len(skipped)
+        assert np.isnan(tr.T_slam_C[skipped]).all() and (tr.map_id[skipped] == -1).all()
+    assert (tr.state[[i for i in range(40) if i not in skipped]] == "ok").all()
 
 
 @pytest.mark.slow

@@ -45,12 +45,14 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import math
 import os
 import re
 import sys
 import tempfile
 import time
 from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -101,6 +103,16 @@ DEFAULTS: dict[str, Any] = {
     # Frames held in memory for the retries (grayscale), at most this many MB; a longer video is
     # tracked once and estimate.json says why.
     "retry_memory_mb": 2048,
+    # Wide-baseline start in near scenes (0: off): ORB-SLAM3 is fed the first frame, then directly
+    # the first frame whose image features have moved by this angle (median displacement / focal
+    # length, deg) from it, so that it initialises its map on that pair; decided on the frames up
+    # to trajectory_start - init_margin_frames. See _WideStart.
+    "init_parallax_deg": 4.0,
+    "init_margin_frames": 15,
+    # ... only when the calibration move shows the scene (median) within this distance, m
+    "init_near_m": 1.0,
+    # the calibration move's length, m (filled in by the estimate stage from trial.yaml)
+    "calibration_baseline_m": None,
 }
 
 #: Retry j (1-based) extracts ``n_features * RETRY_FEATURE_FACTORS[j - 1]`` ORB features (then the
@@ -231,9 +243,22 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
         ("stride", 1),
         ("retries", 0),
         ("retry_memory_mb", 0),
+        ("init_margin_frames", 1),
     ):
         if int(p[key]) < lo:
             raise ArgumentError(f"estimate.orbslam3.{key}: found {p[key]}; expected an integer >= {lo}")
+    if not 0.0 <= float(p["init_parallax_deg"]) < 45.0:
+        raise ArgumentError(
+            f"estimate.orbslam3.init_parallax_deg: found {p['init_parallax_deg']}; expected 0 (off) to 45 "
+            "degrees"
+        )
+    if not float(p["init_near_m"]) > 0.0:
+        raise ArgumentError(f"estimate.orbslam3.init_near_m: found {p['init_near_m']}; expected a distance > 0 (m)")
+    base = p["calibration_baseline_m"]
+    if base is not None and not float(base) > 0.0:
+        raise ArgumentError(
+            f"estimate.orbslam3.calibration_baseline_m: found {base}; expected a length > 0 (m) or null"
+        )
     if not 0.0 <= float(p["retry_below"]) <= 1.0:
         raise ArgumentError(f"estimate.orbslam3.retry_below: found {p['retry_below']}; expected 0..1")
     if int(p["min_th_fast"]) > int(p["ini_th_fast"]):
@@ -417,6 +442,129 @@ class _HeldFrames:
             yield item
 
 
+class _FeatureDrift:
+    """Median image displacement of corners of a first frame, tracked frame to frame.
+
+    Corners (``cv2.goodFeaturesToTrack``) of the first frame are followed by pyramidal
+    Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``) from each frame to the next; a corner whose
+    backward track misses its start by more than ``fb_px`` is dropped for good. ``update`` returns
+    the median distance of the surviving corners from where they were in the first frame, or None
+    once fewer than ``min_alive`` of them survive (the view changed too much to say).
+    """
+
+    def __init__(self, first: NDArray[np.uint8], max_corners: int = 400, fb_px: float = 0.5) -> None:
+        import cv2
+
+        corners = cv2.goodFeaturesToTrack(first, maxCorners=max_corners, qualityLevel=0.01, minDistance=8)
+        self._p0 = np.zeros((0, 1, 2), np.float32) if corners is None else corners.astype(np.float32)
+        self._p = self._p0.copy()
+        self._alive = np.ones(len(self._p0), dtype=bool)
+        self._prev = first
+        self._fb = fb_px
+        self.min_alive = max(30, len(self._p0) // 4)
+
+    def update(self, img: NDArray[np.uint8]) -> float | None:
+        import cv2
+
+        if int(self._alive.sum()) < self.min_alive:
+            return None
+        lk = {"winSize": (21, 21), "maxLevel": 3}
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, img, self._p, None, **lk)  # type: ignore[call-overload]
+        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(img, self._prev, p1, None, **lk)  # type: ignore[call-overload]
+        back = np.linalg.norm((pb - self._p)[:, 0], axis=1)
+        self._alive &= (st[:, 0] == 1) & (st_b[:, 0] == 1) & (back < self._fb)
+        self._p, self._prev = p1, img
+        if int(self._alive.sum()) < self.min_alive:
+            return None
+        return float(np.median(np.linalg.norm((p1 - self._p0)[self._alive, 0], axis=1)))
+
+
+class _WideStart:
+    """The frames to feed ORB-SLAM3, with the start of a calibration move in a near scene thinned out.
+
+    ORB-SLAM3's monocular initialiser builds its map from the first frame pair with just enough
+    parallax. On a short calibration move in front of a near scene (5 cm, 0.6 m away, on the
+    lab trials) that pair is a few pixels apart: the first map is poorly triangulated and its
+    scale drifts while the move goes on. Here the frames before ``last`` are held while the
+    corners of the first frame are tracked (:class:`_FeatureDrift`). At ``last`` the median
+    displacement says how far the scene is (``fx * baseline_m / displacement``); when it is within
+    ``near_m``, the first frame is followed directly by the first held frame whose corners had
+    moved ``min_px``, so that the initialiser sees a wide baseline, and the frames between are
+    never fed (``skipped``). Otherwise (a far scene, where a wide pair leaves too many points
+    without parallax and the initialiser refused it in the rooms of paper-sim; corners lost; no
+    baseline) every frame is fed in order, as without this step. No library call does this:
+    ORB-SLAM3 takes no initial frame pair from outside.
+    """
+
+    def __init__(
+        self,
+        source: Iterable[tuple[int, NDArray[np.uint8]]],
+        min_px: float,
+        last: int,
+        fx: float,
+        baseline_m: float | None,
+        near_m: float,
+    ) -> None:
+        self._source = source
+        self._min_px = float(min_px)
+        self._last = int(last)
+        self._fx = float(fx)
+        self._baseline = None if baseline_m is None else float(baseline_m)
+        self._near = float(near_m)
+        self.skipped: list[int] = []
+        self.info: dict[str, Any] = {"min_px": self._min_px, "used": False}
+
+    def frames(self) -> Iterator[tuple[int, NDArray[np.uint8]]]:
+        it = iter(self._source)
+        first = next(it, None)
+        if first is None:
+            return
+        yield first
+        why = (
+            "off"
+            if self._min_px <= 0
+            else "no calibration baseline"
+            if self._baseline is None
+            else "no frames before the trajectory start"
+            if first[0] >= self._last
+            else ""
+        )
+        if why:
+            self.info["reason"] = why
+            yield from it
+            return
+        drift = _FeatureDrift(first[1])
+        held: list[tuple[int, NDArray[np.uint8]]] = []
+        wide: int | None = None  # position in held of the first frame moved min_px
+        moved: float | None = 0.0
+        after: tuple[int, NDArray[np.uint8]] | None = None
+        for i, img in it:
+            if i > self._last:
+                after = (i, img)
+                break
+            held.append((i, img))
+            if moved is not None:
+                moved = drift.update(img)
+                if wide is None and moved is not None and moved >= self._min_px:
+                    wide = len(held) - 1
+        depth = self._fx * self._baseline / moved if moved else math.inf  # type: ignore[operator]
+        self.info.update(moved_px=moved, scene_depth_m=depth if math.isfinite(depth) else None)
+        if moved is None:
+            self.info["reason"] = "corners lost"
+        elif wide is None:
+            self.info["reason"] = f"corners moved {moved:.1f} px, expected {self._min_px:.1f}"
+        elif depth > self._near:
+            self.info["reason"] = f"scene {depth:.2f} m away, beyond {self._near} m"
+        else:
+            self.skipped = [j for j, _ in held[:wide]]
+            self.info.update(used=True, second_frame=int(held[wide][0]), reason="")
+            held = held[wide:]
+        yield from held
+        if after is not None:
+            yield after
+        yield from it
+
+
 class OrbSlam3Backend:
     """Monocular ORB-SLAM3. ``run`` returns a :class:`CameraTrack` (see the module docstring)."""
 
@@ -443,7 +591,16 @@ class OrbSlam3Backend:
             for i, img in strided(frames, stride, int(p["trajectory_start"]), every)
         )
         start = int(p["trajectory_start"])
-        held = _HeldFrames(source, float(p["retry_memory_mb"]) * 1e6 if runs > 1 or retries else 0.0)
+        min_px = float(K[0, 0]) * math.tan(math.radians(float(p["init_parallax_deg"])))
+        wide = _WideStart(
+            source,
+            min_px,
+            start - int(p["init_margin_frames"]),
+            float(K[0, 0]),
+            p["calibration_baseline_m"],
+            float(p["init_near_m"]),
+        )
+        held = _HeldFrames(wide.frames(), float(p["retry_memory_mb"]) * 1e6 if runs > 1 or retries else 0.0)
         too_long = f"the frames exceed retry_memory_mb ({p['retry_memory_mb']} MB held at most)"
         results: list[CameraTrack] = []
         settings: list[dict[str, Any]] = []
@@ -492,8 +649,16 @@ class OrbSlam3Backend:
         }
         if retry_note:
             info["runs"]["note"] = retry_note
-        if stride > 1:
-            return fill_skipped(chosen, np.asarray(every, np.int64), info, stride)
+        info["wide_start"] = dict(wide.info, skipped_frames=len(wide.skipped))
+        if stride > 1 or wide.skipped:
+            track = fill_skipped(chosen, np.asarray(every, np.int64), info, stride)
+            if wide.skipped:
+                # Held back before the map existed: not initialised, never a pose.
+                rows = np.searchsorted(track.frame, np.asarray(wide.skipped, np.int64))
+                state, T, map_id = track.state.copy(), track.T_slam_C.copy(), track.map_id.copy()
+                state[rows], T[rows], map_id[rows] = "not_initialized", np.nan, -1
+                track = replace(track, state=state, T_slam_C=T, map_id=map_id)
+            return track
         return CameraTrack(
             NAME,
             chosen.frame,
@@ -551,7 +716,18 @@ class OrbSlam3Backend:
                 stopped = False
                 try:
                     t0 = time.perf_counter()
-                    for i, gray in frames:
+                    source = iter(frames)
+                    while True:
+                        t_ask = time.perf_counter()
+                        item = next(source, None)
+                        if item is None:
+                            break
+                        i, gray = item
+                        if pace > 0:
+                            # A frame that took longer than a frame period to arrive (the frames
+                            # _WideStart holds while it decides) moves the schedule on by the excess,
+                            # so that the frames after it are not fed in a burst.
+                            t0 += max(0.0, time.perf_counter() - t_ask - 1.0 / pace)
                         if most_misses is not None and misses > most_misses:
                             stopped = True
                             break

@@ -157,13 +157,19 @@ def _read_ingest(interim_dir: Path) -> tuple[dict[str, Any], Path]:
 
 
 def _backend_params(
-    params: EstimateParams, camera: str, t_camera_ns: NDArray[np.int64], t0_frame: int, fps: float
+    params: EstimateParams,
+    camera: str,
+    t_camera_ns: NDArray[np.int64],
+    t0_frame: int,
+    fps: float,
+    baseline_m: float | None = None,
 ) -> dict[str, Any]:
     """The backend's parameter group, completed with what the trial knows.
 
     ORB-SLAM3 and COLMAP keep the map holding the trajectory start (``trajectory_start`` = t0)
-    and ORB-SLAM3 spaces keyframes by the camera rate (``fps``, from the video's timestamps);
-    both are filled in unless params.yaml sets them. A replayed trajectory file is stamped on the
+    and ORB-SLAM3 spaces keyframes by the camera rate (``fps``, from the video's timestamps) and
+    starts its map across the calibration move of ``calibration_baseline_m`` in near scenes; all
+    are filled in unless params.yaml sets them. A replayed trajectory file is stamped on the
     camera clock (video PTS or the timestamps file), as an external SLAM run on the same video
     writes it.
     """
@@ -182,6 +188,7 @@ def _backend_params(
     group.setdefault("trajectory_start", int(t0_frame))
     if params.backend == "orbslam3":
         group.setdefault("fps", float(fps))
+        group.setdefault("calibration_baseline_m", baseline_m)
     return group
 
 
@@ -674,7 +681,14 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             files.video,
             intr,
             {
-                **_backend_params(params, cam.name, fdf["t_camera_ns"].to_numpy(), t0, _fps(vindex)),
+                **_backend_params(
+                    params,
+                    cam.name,
+                    fdf["t_camera_ns"].to_numpy(),
+                    t0,
+                    _fps(vindex),
+                    None if cam.calibration is None else cam.calibration.baseline_m,
+                ),
                 **overrides,
             },
             isolate=params.isolate_backend,
