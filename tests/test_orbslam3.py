@@ -457,7 +457,12 @@ def _record_fed(monkeypatch: pytest.MonkeyPatch) -> list[list[int]]:
         seen.append(idx)
         n = len(idx)
         return CameraTrack(
-            "orbslam3", np.array(idx), _screw(np.array(idx)), np.full(n, "ok"), np.full(n, 50), np.zeros(n),
+            "orbslam3",
+            np.array(idx),
+            _screw(np.array(idx)),
+            np.full(n, "ok"),
+            np.full(n, 50),
+            np.zeros(n),
             info={"map_segments": 1},
         )
 

@@ -253,7 +253,9 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
             "degrees"
         )
     if not float(p["init_near_m"]) > 0.0:
-        raise ArgumentError(f"estimate.orbslam3.init_near_m: found {p['init_near_m']}; expected a distance > 0 (m)")
+        raise ArgumentError(
+            f"estimate.orbslam3.init_near_m: found {p['init_near_m']}; expected a distance > 0 (m)"
+        )
     base = p["calibration_baseline_m"]
     if base is not None and not float(base) > 0.0:
         raise ArgumentError(
