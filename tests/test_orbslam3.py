@@ -487,10 +487,27 @@ def test_wide_start_feeds_the_first_frame_then_the_first_moved_far_enough_in_a_n
     monkeypatch: pytest.MonkeyPatch, params: dict[str, Any], skipped: list[int]
 ) -> None:
     seen = _record_fed(monkeypatch)
-    frames = [(i, _shifted(3.0 * min(i, 20))) for i in range(40)]
+    read: list[int] = []
+    reads_at_start: list[int] = []
+    real_run_once = O.OrbSlam3Backend._run_once
+
+    def run_once(self: object, frames: object, *args: object) -> CameraTrack:
+        reads_at_start.append(len(read))
+        return real_run_once(self, frames, *args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(O.OrbSlam3Backend, "_run_once", run_once)
+
+    def frames() -> Any:
+        for i in range(40):
+            read.append(i)
+            yield i, _shifted(3.0 * min(i, 20))
+
     intr = intrinsics(320, 240)
-    tr = O.OrbSlam3Backend().run(frames, intr, {"trajectory_start": 30, "init_margin_frames": 5, **params})
+    tr = O.OrbSlam3Backend().run(frames(), intr, {"trajectory_start": 30, "init_margin_frames": 5, **params})
     assert seen == [[i for i in range(40) if i not in skipped]]
+    # decided on frames 0..25 (and the one after) before ORB-SLAM3 started, when it was on
+    deciding = params.get("calibration_baseline_m") and params.get("init_parallax_deg", 4.0) > 0
+    assert reads_at_start == [27 if deciding else 1]
     assert len(tr) == 40 and tr.frame.tolist() == list(range(40))
     info = tr.info["wide_start"]
     assert info["used"] == bool(skipped) and info["skipped_frames"] == len(skipped)

@@ -488,7 +488,8 @@ class _WideStart:
     parallax. On a short calibration move in front of a near scene (5 cm, 0.6 m away, on the
     lab trials) that pair is a few pixels apart: the first map is poorly triangulated and its
     scale drifts while the move goes on. Here the frames before ``last`` are held while the
-    corners of the first frame are tracked (:class:`_FeatureDrift`). At ``last`` the median
+    corners of the first frame are tracked (:class:`_FeatureDrift`), all before ORB-SLAM3 starts
+    (:meth:`decide`: it then sees the frames at its usual pace). At ``last`` the median
     displacement says how far the scene is (``fx * baseline_m / displacement``); when it is within
     ``near_m``, the first frame is followed directly by the first held frame whose corners had
     moved ``min_px``, so that the initialiser sees a wide baseline, and the frames between are
@@ -515,41 +516,41 @@ class _WideStart:
         self._near = float(near_m)
         self.skipped: list[int] = []
         self.info: dict[str, Any] = {"min_px": self._min_px, "used": False}
+        self._it: Iterator[tuple[int, NDArray[np.uint8]]] | None = None
+        self._feed: list[tuple[int, NDArray[np.uint8]]] = []
 
-    def frames(self) -> Iterator[tuple[int, NDArray[np.uint8]]]:
-        it = iter(self._source)
-        first = next(it, None)
-        if first is None:
-            return
-        yield first
+    def decide(self) -> None:
+        """Read the frames up to ``last`` and decide what to feed; before ORB-SLAM3 starts."""
+        self._it = iter(self._source)
+        first = next(self._it, None)
+        self._feed = [] if first is None else [first]
         why = (
             "off"
             if self._min_px <= 0
             else "no calibration baseline"
             if self._baseline is None
+            else "no frames"
+            if first is None
             else "no frames before the trajectory start"
             if first[0] >= self._last
             else ""
         )
-        if why:
+        if why or first is None or self._baseline is None:
             self.info["reason"] = why
-            yield from it
             return
         drift = _FeatureDrift(first[1])
         held: list[tuple[int, NDArray[np.uint8]]] = []
         wide: int | None = None  # position in held of the first frame moved min_px
         moved: float | None = 0.0
-        after: tuple[int, NDArray[np.uint8]] | None = None
-        for i, img in it:
-            if i > self._last:
-                after = (i, img)
-                break
+        for i, img in self._it:
             held.append((i, img))
+            if i > self._last:
+                break
             if moved is not None:
                 moved = drift.update(img)
                 if wide is None and moved is not None and moved >= self._min_px:
                     wide = len(held) - 1
-        depth = self._fx * self._baseline / moved if moved else math.inf  # type: ignore[operator]
+        depth = self._fx * self._baseline / moved if moved else math.inf
         self.info.update(moved_px=moved, scene_depth_m=depth if math.isfinite(depth) else None)
         if moved is None:
             self.info["reason"] = "corners lost"
@@ -561,10 +562,16 @@ class _WideStart:
             self.skipped = [j for j, _ in held[:wide]]
             self.info.update(used=True, second_frame=int(held[wide][0]), reason="")
             held = held[wide:]
-        yield from held
-        if after is not None:
-            yield after
-        yield from it
+        self._feed.extend(held)
+
+    def frames(self) -> Iterator[tuple[int, NDArray[np.uint8]]]:
+        """The frames to feed: what :meth:`decide` kept, then the rest of the source."""
+        if self._it is None:
+            self.decide()
+        assert self._it is not None
+        feed, self._feed = self._feed, []
+        yield from feed
+        yield from self._it
 
 
 class OrbSlam3Backend:
@@ -602,6 +609,8 @@ class OrbSlam3Backend:
             p["calibration_baseline_m"],
             float(p["init_near_m"]),
         )
+        # Decided before ORB-SLAM3 starts, so that it sees the frames at its usual pace.
+        wide.decide()
         held = _HeldFrames(wide.frames(), float(p["retry_memory_mb"]) * 1e6 if runs > 1 or retries else 0.0)
         too_long = f"the frames exceed retry_memory_mb ({p['retry_memory_mb']} MB held at most)"
         results: list[CameraTrack] = []
@@ -718,18 +727,7 @@ class OrbSlam3Backend:
                 stopped = False
                 try:
                     t0 = time.perf_counter()
-                    source = iter(frames)
-                    while True:
-                        t_ask = time.perf_counter()
-                        item = next(source, None)
-                        if item is None:
-                            break
-                        i, gray = item
-                        if pace > 0:
-                            # A frame that took longer than a frame period to arrive (the frames
-                            # _WideStart holds while it decides) moves the schedule on by the excess,
-                            # so that the frames after it are not fed in a burst.
-                            t0 += max(0.0, time.perf_counter() - t_ask - 1.0 / pace)
+                    for i, gray in frames:
                         if most_misses is not None and misses > most_misses:
                             stopped = True
                             break
