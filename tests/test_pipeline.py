@@ -46,11 +46,12 @@ def _path_length(p: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
 
 
-def test_replayed_truth_recovers_the_configuration(tiny_raw: Path, tmp_path: Path) -> None:
-    """Truth camera poses, moved into an arbitrary similarity frame, are projected back exactly."""
+def _replayed_truth(tiny_raw: Path, tmp_path: Path, s: float) -> tuple[Path, Path]:
+    """Ingest the tiny trial; write its truth camera poses, moved by a similarity of scale ``s``, as
+    a TUM file on the camera clock. Returns (interim folder, TUM file)."""
+    from scipy.spatial.transform import Rotation
+
     from softpipe.sources.trajectory import Trajectory, write_tum
-    from softpipe.stages.estimate import EstimateParams, run_estimate
-    from softpipe.stages.evaluate import EvaluateParams, run_evaluate
     from softpipe.stages.ingest import IngestParams, run_ingest
 
     interim = tmp_path / "interim"
@@ -59,17 +60,24 @@ def test_replayed_truth_recovers_the_configuration(tiny_raw: Path, tmp_path: Pat
     truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
     T_S0_C = transform_from_pose7(truth[POSE].to_numpy())
     rng = np.random.default_rng(1)
-    from scipy.spatial.transform import Rotation
-
     R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
-    s, t = 7.3, rng.normal(size=3)
+    t = rng.normal(size=3)
     T_slam = T_S0_C.copy()
     T_slam[:, :3, :3] = R @ T_S0_C[:, :3, :3]
     T_slam[:, :3, 3] = s * (T_S0_C[:, :3, 3] @ R.T) + t
     t_cam = frames.sort_values("frame")["t_camera_ns"].to_numpy()
     tum = tmp_path / "tip.tum"
     write_tum(tum, Trajectory(t_cam[truth["frame"].to_numpy()], T_slam))
+    return interim, tum
 
+
+def test_replayed_truth_recovers_the_configuration(tiny_raw: Path, tmp_path: Path) -> None:
+    """Truth camera poses, moved into an arbitrary similarity frame, are projected back exactly."""
+    from softpipe.stages.estimate import EstimateParams, run_estimate
+    from softpipe.stages.evaluate import EvaluateParams, run_evaluate
+
+    s = 7.3
+    interim, tum = _replayed_truth(tiny_raw, tmp_path, s)
     processed = tmp_path / "processed"
     res = run_estimate(interim, EstimateParams(backend="replay", replay={"tip": str(tum)}), processed)
     info = res.cameras["tip"]
@@ -106,6 +114,33 @@ def test_replayed_truth_recovers_the_configuration(tiny_raw: Path, tmp_path: Pat
         100 * np.sqrt(np.mean(np.sum(d**2, axis=1))) / _path_length(both[["tx_g", "ty_g", "tz_g"]].to_numpy())
     )
     assert m["projected"]["e_t_percent"] == pytest.approx(e_t, rel=1e-9)
+
+
+@pytest.mark.parametrize(("depth_m", "warned"), [(0.14, False), (0.05, True), (0.4, True)])
+def test_a_calibration_scale_far_from_the_scene_depth_is_warned_about(
+    tiny_raw: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, depth_m: float, warned: bool
+) -> None:
+    """The replayed map has 1 / 7.3 = 0.137 m per unit; the backend says how far the scene was."""
+    from softpipe.stages import estimate
+
+    real = estimate._run_backend
+
+    def with_depth(*args: object, **kw: object) -> object:
+        track = real(*args, **kw)  # type: ignore[arg-type]
+        return dataclasses.replace(track, info={**track.info, "wide_start": {"scene_depth_m": depth_m}})
+
+    monkeypatch.setattr(estimate, "_run_backend", with_depth)
+    interim, tum = _replayed_truth(tiny_raw, tmp_path, 7.3)
+    params = estimate.EstimateParams(backend="replay", replay={"tip": str(tum)})
+    res = estimate.run_estimate(interim, params, tmp_path / "processed")
+    info = res.cameras["tip"]
+    assert info["scale_source"] == "calibration"
+    ratio = info["scale"] / depth_m
+    assert info["scale_diagnostics"]["scale_to_depth"] == pytest.approx(ratio, rel=1e-12)
+    hits = [w for w in res.warnings if "times the scene depth" in w]
+    assert bool(hits) == warned, (ratio, res.warnings)
+    if warned:
+        assert f"{ratio:.2g} times the scene depth its image motion shows ({depth_m:.2g} m" in hits[0]
 
 
 @pytest.mark.parametrize("bridge", [True, False])

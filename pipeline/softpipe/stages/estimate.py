@@ -277,6 +277,14 @@ def _run_backend(
             )
 
 
+#: A calibration scale more than this factor from the scene depth of the move is warned about. On
+#: 88 camera runs scaled by their move (paper-sim, paper-lab x 3, multi-segment) the ratio had
+#: median 1.08 and 5-95 % range 0.90-2.3; 6 were above 2, among them the worst of each study
+#: (projected e_t 13.8 % multi-segment, 3.7 % paper-lab, 1.8 and 1.6 % paper-sim), the other two 0.35
+#: and 0.72 %.
+SCALE_DEPTH_WARN = 2.0
+
+
 def _implausible_move(diag: dict[str, Any]) -> str | None:
     """Why the SLAM view of a lateral calibration move cannot be trusted for the scale, or None.
 
@@ -763,6 +771,19 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                     "scale from the kinematics instead"
                 )
                 use_calib = False
+            depth = (dict(track.info).get("wide_start") or {}).get("scene_depth_m")
+            if use_calib and depth:
+                # ORB-SLAM3 sets the median depth of its first map to one unit: a map that kept its
+                # first scale through the move gives a scale near the scene depth the corner tracks
+                # of the move give (fx * baseline / displacement).
+                diag["scene_depth_m"], diag["scale_to_depth"] = float(depth), float(scale / depth)
+                if not 1 / SCALE_DEPTH_WARN <= scale / depth <= SCALE_DEPTH_WARN:
+                    cam_w.append(
+                        f"camera {cam.name}: the calibration move gives {scale:.3g} m per SLAM unit, "
+                        f"{scale / depth:.2g} times the scene depth its image motion shows ({depth:.2g} m; "
+                        "ORB-SLAM3 starts its map at one unit of depth): the map changed scale during the "
+                        "move, so this camera's translation is suspect"
+                    )
         if not use_calib:
             q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), lambdas)
             scale, diag = align.scale_from_kinematics(
