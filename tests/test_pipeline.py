@@ -333,15 +333,12 @@ def test_orbslam3_is_given_the_trajectory_start_rate_and_calibration_length() ->
     assert _backend_params(EstimateParams(), "tip", t_ns, 0, 30.0)["calibration_baseline_m"] is None
 
 
-def test_three_segments_replayed_truth_recover_every_segment(tmp_path: Path) -> None:
-    """Three segments, three cameras: Algorithm 1 base to tip recovers each segment's q."""
-    from scipy.spatial.transform import Rotation
-
+def _tri_trial(tmp_path: Path) -> tuple[Path, pd.DataFrame]:
+    """A three-segment, three-camera trial (20 calibration + 30 trajectory frames), ingested.
+    Returns (interim folder, truth camera poses)."""
     from softpipe.sim import presets
     from softpipe.sim.camera import PinholeCamera
     from softpipe.sim.motion import Motion
-    from softpipe.sources.trajectory import Trajectory, write_tum
-    from softpipe.stages.estimate import EstimateParams, run_estimate
     from softpipe.stages.ingest import IngestParams, run_ingest
     from softpipe.stages.simulate import write_trial
 
@@ -353,8 +350,18 @@ def test_three_segments_replayed_truth_recover_every_segment(tmp_path: Path) -> 
     write_trial(plan, tmp_path / "raw")
     interim = tmp_path / "interim"
     run_ingest(tmp_path / "raw" / "tri", IngestParams(), interim)
+    return interim, pd.read_parquet(tmp_path / "raw" / "tri" / "truth" / "camera_poses.parquet")
+
+
+def test_three_segments_replayed_truth_recover_every_segment(tmp_path: Path) -> None:
+    """Three segments, three cameras: Algorithm 1 base to tip recovers each segment's q."""
+    from scipy.spatial.transform import Rotation
+
+    from softpipe.sources.trajectory import Trajectory, write_tum
+    from softpipe.stages.estimate import EstimateParams, run_estimate
+
+    interim, truth = _tri_trial(tmp_path)
     frames = pd.read_parquet(interim / "frames.parquet")
-    truth = pd.read_parquet(tmp_path / "raw" / "tri" / "truth" / "camera_poses.parquet")
     rng = np.random.default_rng(2)
     replay = {}
     for cam in ("cam1", "cam2", "cam3"):
@@ -382,6 +389,58 @@ def test_three_segments_replayed_truth_recover_every_segment(tmp_path: Path) -> 
         assert err < 1e-4, (seg, err)
     backbone = pd.read_parquet(tmp_path / "processed" / "backbone.parquet")
     assert set(backbone.segment) == {"seg1", "seg2", "seg3"}
+
+
+def test_a_retried_proximal_camera_has_the_later_kinematic_scales_redone(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """ORB-SLAM3 stand-in on three segments, every scale from the kinematics: cam1's first run has
+    2 cm of noise, its retry is exact; cam2 and cam3 are exact and tracked once. After the retry
+    their scales are fitted again on the retried cam1, so every segment is recovered."""
+    from scipy.spatial.transform import Rotation
+
+    import softpipe.stages.estimate as E
+    from softpipe.slam.base import CameraTrack
+
+    interim, truth = _tri_trial(tmp_path)
+    rng = np.random.default_rng(5)
+    exact, scales = {}, {}
+    for cam in ("cam1", "cam2", "cam3"):
+        T = transform_from_pose7(truth[truth.camera == cam].sort_values("frame")[POSE].to_numpy())
+        R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+        scales[cam] = float(rng.uniform(0.5, 20))
+        T_slam = T.copy()
+        T_slam[:, :3, :3] = R @ T[:, :3, :3]
+        T_slam[:, :3, 3] = scales[cam] * (T[:, :3, 3] @ R.T) + rng.normal(size=3)
+        exact[cam] = T_slam
+    noisy = exact["cam1"].copy()
+    noisy[20:, :3, 3] += rng.normal(0.0, 0.02 * scales["cam1"], (len(noisy) - 20, 3))
+    calls: list[str] = []
+
+    def fake_backend(backend: str, video: Path, intr: object, params: dict, **kw: object) -> CameraTrack:
+        cam = Path(video).stem
+        calls.append(cam)
+        T = noisy if cam == "cam1" and calls.count(cam) == 1 else exact[cam]
+        n = len(T)
+        return CameraTrack("orbslam3", np.arange(n), T, np.full(n, "ok"), np.full(n, 100), np.zeros(n, int))
+
+    monkeypatch.setattr(E, "_run_backend", fake_backend)
+    params = E.EstimateParams(
+        backend="orbslam3", bridge_lost=False, scale="kinematics", kinematic_retry_cost=0.01, lambda_R=0.4
+    )
+    res = E.run_estimate(interim, params, tmp_path / "processed")
+    assert sorted(calls) == ["cam1", "cam1", "cam2", "cam3"]  # cam2 and cam3 were not tracked again
+    retry = res.cameras["cam1"]["kinematic_retry"]
+    assert retry["done"] and retry["kept"] == "retry" and retry["rescaled"] == ["cam2", "cam3"]
+    for cam in ("cam1", "cam2", "cam3"):
+        assert res.cameras[cam]["scale"] == pytest.approx(1 / scales[cam], rel=1e-4), cam
+    shape = pd.read_parquet(tmp_path / "processed" / "shape.parquet")
+    q_true = pd.read_parquet(tmp_path / "raw" / "tri" / "truth" / "q.parquet")
+    merged = shape.merge(q_true, on=["frame", "segment"], suffixes=("", "_true"))
+    for seg, g in merged.groupby("segment"):
+        assert np.hypot(g["dx"] - g["dx_true"], g["dy"] - g["dy_true"]).max() < 1e-4, seg
+    timings = json.loads((tmp_path / "processed" / "estimate.json").read_text())["timings_s"]
+    assert {"rescale_cam2_s", "rescale_cam3_s", "kinematic_retry_cam1_s"} <= set(timings)
 
 
 @pytest.mark.parametrize("retry_fits_better", [True, False])

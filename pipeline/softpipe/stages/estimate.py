@@ -643,6 +643,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     # Base to tip (Algorithm 1 order): a distal camera's kinematic scale needs the proximal fit.
     order = sorted(range(len(spec.cameras)), key=lambda k: robot.cameras[k].segment)
     odometry_cache: dict[str, tuple[FloatArray, dict[str, Any]]] = {}
+    # Each camera's SLAM track of its first run: a camera whose scale is redone after a proximal
+    # camera's kinematic retry is not tracked again.
+    track_cache: dict[str, Any] = {}
     cam_warnings: dict[str, list[str]] = {}
     slam_rows: dict[str, pd.DataFrame] = {}
 
@@ -675,6 +678,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             cam_w.append(f"camera {cam.name}: SLAM ran at {size[0]}x{size[1]} ({note})")
         # Started beside SLAM at the lowest CPU priority, the rotation odometry is usually done by
         # the time SLAM is (paced SLAM leaves a core mostly idle); dropped when SLAM tracked all.
+        reuse = not overrides and cam.name in track_cache
         vo_job = (
             alongside.enter_context(_AlongsideOdometry((files.video, size, intr, len(fdf), t0, params)))
             if params.bridge_lost
@@ -682,28 +686,35 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             and params.isolate_backend
             and params.backend != "replay"
             and cam.name not in odometry_cache
+            and not reuse
             else None
         )
-        track = _run_backend(
-            params.backend,
-            files.video,
-            intr,
-            {
-                **_backend_params(
-                    params,
-                    cam.name,
-                    fdf["t_camera_ns"].to_numpy(),
-                    t0,
-                    _fps(vindex),
-                    None if cam.calibration is None else cam.calibration.baseline_m,
-                ),
-                **overrides,
-            },
-            isolate=params.isolate_backend,
-            retries=params.crash_retries,
-            size=size,
-            timeout_s=_slam_timeout(params, len(fdf)),
+        track = (
+            track_cache[cam.name]
+            if reuse
+            else _run_backend(
+                params.backend,
+                files.video,
+                intr,
+                {
+                    **_backend_params(
+                        params,
+                        cam.name,
+                        fdf["t_camera_ns"].to_numpy(),
+                        t0,
+                        _fps(vindex),
+                        None if cam.calibration is None else cam.calibration.baseline_m,
+                    ),
+                    **overrides,
+                },
+                isolate=params.isolate_backend,
+                retries=params.crash_retries,
+                size=size,
+                timeout_s=_slam_timeout(params, len(fdf)),
+            )
         )
+        if not overrides:
+            track_cache[cam.name] = track
         if len(track) != len(fdf) or not np.array_equal(track.frame, fdf["frame"].to_numpy()):
             raise SlamError(
                 f"camera {cam.name}: backend {params.backend!r} returned {len(track)} frames, "
@@ -881,7 +892,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 **_bridged_quaternions(R_bridged, bridged),
             }
         )
-        timings[f"slam_{cam.name}_s"] = time.perf_counter() - t_cam
+        timings[f"{'rescale' if reuse else 'slam'}_{cam.name}_s"] = time.perf_counter() - t_cam
 
     def project_all() -> tuple[Any, NDArray[np.int64], NDArray[np.int64], str]:
         """PCC projection of every camera's S0 poses over the reference camera's trajectory frames."""
@@ -926,17 +937,23 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         if not cost > params.kinematic_retry_cost:
             continue
         record: dict[str, Any] = {"cost": cost, "threshold": params.kinematic_retry_cost}
-        later = [spec.cameras[cj].name for cj in order[k + 1 :]]
-        if any(cam_info[c]["scale_source"] == "kinematics" for c in later):
-            # Their kinematic scales were fitted on this camera's poses: redoing it would leave them stale.
-            cam_info[name]["kinematic_retry"] = {**record, "done": False, "why": "later cameras' scale"}
-            continue
+        # Later cameras whose kinematic scale was fitted on this camera's poses: their scale (and what
+        # follows from it) is redone on their own SLAM track after the retry.
+        redo = [
+            cj for cj in order[k + 1 :] if cam_info[spec.cameras[cj].name]["scale_source"] == "kinematics"
+        ]
+        if redo:
+            record["rescaled"] = [spec.cameras[cj].name for cj in redo]
         t_retry = time.perf_counter()
-        saved = (cam_info[name], slam_rows[name], s0_poses[name], cam_warnings[name], dict(timings))
+        names = [name] + [spec.cameras[cj].name for cj in redo]
+        saved_cams = {c: (cam_info[c], slam_rows[c], s0_poses[c], cam_warnings[c]) for c in names}
+        saved_timings = dict(timings)
         overrides = _retry_overrides(params, cam_info[name])
         try:
             with contextlib.ExitStack() as alongside:
                 process_camera(ci, overrides, alongside)
+                for cj in redo:
+                    process_camera(cj, {}, alongside)
             again = project_all()
             cost_again = _segment_cost(again[0], robot.cameras[ci].segment)
         except (SlamError, ProjectionError) as err:  # the first run stands; the reason is recorded
@@ -946,9 +963,10 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             assert again is not None
             res, frames_traj, t_traj, ref_cam = again
         else:
-            cam_info[name], slam_rows[name], s0_poses[name], cam_warnings[name] = saved[:4]
+            for c, (info_c, rows_c, s0_c, warn_c) in saved_cams.items():
+                cam_info[c], slam_rows[c], s0_poses[c], cam_warnings[c] = info_c, rows_c, s0_c, warn_c
             timings.clear()
-            timings.update(saved[4])
+            timings.update(saved_timings)
         timings[f"kinematic_retry_{name}_s"] = time.perf_counter() - t_retry
         cam_info[name]["kinematic_retry"] = {
             **record,
