@@ -792,8 +792,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                     cam_w.append(
                         f"camera {cam.name}: the calibration move gives {scale:.3g} m per SLAM unit, "
                         f"{scale / depth:.2g} times the scene depth its image motion shows ({depth:.2g} m; "
-                        "ORB-SLAM3 starts its map at one unit of depth): the map changed scale during the "
-                        "move, so this camera's translation is suspect"
+                        "ORB-SLAM3 starts its map at one unit of depth): the SLAM map's scale, and with it "
+                        "this camera's translation, is suspect"
                     )
         if not use_calib:
             q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), lambdas)
