@@ -408,7 +408,8 @@ def test_skipped_frames_get_the_interpolation_of_their_fed_neighbours() -> None:
     }
 
 
-def test_stride_feeds_every_other_frame_from_the_trajectory_start(monkeypatch: pytest.MonkeyPatch) -> None:
+def _record_fed(monkeypatch: pytest.MonkeyPatch) -> list[list[int]]:
+    """ORB-SLAM3 stand-in: every fed frame ok on a screw motion; returns the frame lists fed."""
     seen: list[list[int]] = []
 
     def run_once(self: object, frames: object, *args: object) -> CameraTrack:
@@ -426,6 +427,11 @@ def test_stride_feeds_every_other_frame_from_the_trajectory_start(monkeypatch: p
         )
 
     monkeypatch.setattr(O.OrbSlam3Backend, "_run_once", run_once)
+    return seen
+
+
+def test_stride_feeds_every_other_frame_from_the_trajectory_start(monkeypatch: pytest.MonkeyPatch) -> None:
+    seen = _record_fed(monkeypatch)
     frames = [(i, np.zeros((240, 320), np.uint8)) for i in range(10)]
     tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"stride": 3, "trajectory_start": 4})
     assert seen == [[1, 4, 7]]
@@ -447,27 +453,6 @@ def test_feature_drift_is_the_shift_of_the_image() -> None:
     moved = [drift.update(_shifted(1.5 * k)) for k in range(1, 11)]
     assert all(m is not None for m in moved)
     assert np.allclose(moved, 1.5 * np.arange(1, 11), atol=0.1)
-
-
-def _record_fed(monkeypatch: pytest.MonkeyPatch) -> list[list[int]]:
-    seen: list[list[int]] = []
-
-    def run_once(self: object, frames: object, *args: object) -> CameraTrack:
-        idx = [i for i, _ in frames]  # type: ignore[attr-defined]
-        seen.append(idx)
-        n = len(idx)
-        return CameraTrack(
-            "orbslam3",
-            np.array(idx),
-            _screw(np.array(idx)),
-            np.full(n, "ok"),
-            np.full(n, 50),
-            np.zeros(n),
-            info={"map_segments": 1},
-        )
-
-    monkeypatch.setattr(O.OrbSlam3Backend, "_run_once", run_once)
-    return seen
 
 
 @pytest.mark.parametrize(
