@@ -20,6 +20,7 @@ act on normalised coordinates and do not change).
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import Any
 
 import cv2
 import numpy as np
@@ -64,7 +65,7 @@ def rotation_between(
     return R, inliers
 
 
-def _bearings(pts: FloatArray, K: FloatArray, dist: FloatArray) -> FloatArray:
+def _bearings(pts: NDArray[Any], K: FloatArray, dist: FloatArray) -> FloatArray:
     xy = cv2.undistortPoints(pts.reshape(-1, 1, 2).astype(np.float64), K, dist).reshape(-1, 2)
     b = np.hstack([xy, np.ones((xy.shape[0], 1))])
     out: FloatArray = b / np.linalg.norm(b, axis=1, keepdims=True)
@@ -206,6 +207,30 @@ def rotation_rate_from_frames(
     return chained_rate(t, R, baseline)
 
 
+def track_corners(
+    prev: NDArray[np.uint8],
+    img: NDArray[np.uint8],
+    p0: NDArray[Any],
+    fb_max_px: float,
+    guess: NDArray[Any] | None = None,
+    **lk: object,
+) -> tuple[NDArray[Any], NDArray[np.bool_]]:
+    """Pyramidal Lucas-Kanade tracks (``cv2.calcOpticalFlowPyrLK``, options ``lk``) of the corners
+    ``p0`` (M, 1, 2) of ``prev`` into ``img``, checked backward: ``(p1, ok)``, ``ok`` (M,) where both
+    directions converged and the backward track returns within ``fb_max_px`` of its start (a track
+    that does not come back to where it started is wrong). ``guess``: where to start in ``img``."""
+    if guess is None:
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, p0, None, **lk)  # type: ignore[call-overload]
+        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(img, prev, p1, None, **lk)  # type: ignore[call-overload]
+    else:
+        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, p0, guess.copy(), flags=flags, **lk)  # type: ignore[call-overload]
+        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(img, prev, p1, p0.copy(), flags=flags, **lk)  # type: ignore[call-overload]
+    ok = (st.reshape(-1) == 1) & (st_b.reshape(-1) == 1)
+    ok &= np.linalg.norm((pb - p0).reshape(-1, 2), axis=1) < fb_max_px
+    return p1, ok
+
+
 def _pair_rotation(
     a: NDArray[np.uint8],
     b: NDArray[np.uint8],
@@ -220,11 +245,7 @@ def _pair_rotation(
     if p0 is None or len(p0) < min_inliers:
         return failed
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, None, winSize=(21, 21), maxLevel=3, criteria=crit)
-    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, None, winSize=(21, 21), maxLevel=3, criteria=crit)
-    # Forward-backward check: a track that does not come back to where it started is wrong.
-    fb = np.linalg.norm((p0 - p0b).reshape(-1, 2), axis=1)
-    good = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < 1.0)
+    p1, good = track_corners(a, b, p0, 1.0, winSize=(21, 21), maxLevel=3, criteria=crit)
     if good.sum() < min_inliers:
         return failed
     b1 = _bearings(p0.reshape(-1, 2)[good], K, D)
@@ -236,4 +257,10 @@ def _pair_rotation(
     return R
 
 
-__all__ = ["chained_rate", "pair_rotations_from_frames", "rotation_between", "rotation_rate_from_frames"]
+__all__ = [
+    "chained_rate",
+    "pair_rotations_from_frames",
+    "rotation_between",
+    "rotation_rate_from_frames",
+    "track_corners",
+]

@@ -466,15 +466,12 @@ class _FeatureDrift:
         self.min_alive = max(30, len(self._p0) // 4)
 
     def update(self, img: NDArray[np.uint8]) -> float | None:
-        import cv2
+        from softpipe.visual_rate import track_corners
 
         if int(self._alive.sum()) < self.min_alive:
             return None
-        lk = {"winSize": (21, 21), "maxLevel": 3}
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, img, self._p, None, **lk)  # type: ignore[call-overload]
-        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(img, self._prev, p1, None, **lk)  # type: ignore[call-overload]
-        back = np.linalg.norm((pb - self._p)[:, 0], axis=1)
-        self._alive &= (st[:, 0] == 1) & (st_b[:, 0] == 1) & (back < self._fb)
+        p1, ok = track_corners(self._prev, img, self._p, self._fb, winSize=(21, 21), maxLevel=3)
+        self._alive &= ok
         self._p, self._prev = p1, img
         if int(self._alive.sum()) < self.min_alive:
             return None
@@ -571,6 +568,7 @@ class _WideStart:
         assert self._it is not None
         feed, self._feed = self._feed, []
         yield from feed
+        del feed  # the held frames are not kept while the rest of the video is fed
         yield from self._it
 
 

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -42,6 +43,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from softpipe.errors import ArgumentError
 from softpipe.geometry import rotation_angle
+from softpipe.visual_rate import track_corners
 
 FloatArray = NDArray[np.float64]
 
@@ -87,7 +89,7 @@ def kabsch_rotation(a: FloatArray, b: FloatArray) -> FloatArray:
     return np.asarray(Vt.T @ np.diag([1.0, 1.0, d]) @ U.T)
 
 
-def _bearings(pts: FloatArray, K: FloatArray, dist: FloatArray, model: str) -> FloatArray:
+def _bearings(pts: NDArray[Any], K: FloatArray, dist: FloatArray, model: str) -> FloatArray:
     """Unit bearing vectors (m, 3) of pixel points (m, 2)."""
     src = pts.reshape(-1, 1, 2).astype(np.float64)
     if model == "equidistant":
@@ -163,15 +165,7 @@ def _pair_rotation(
     (NaN, 0, NaN, False when fewer than ``min_inliers`` consistent tracks), KLT started at
     ``guess`` when given; ``essential_px`` set: the essential matrix's rotation where usable."""
     nan3 = np.full((3, 3), np.nan)
-    if guess is None:
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, p0, None, **lk)  # type: ignore[call-overload]
-        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(img, prev, p1, None, **lk)  # type: ignore[call-overload]
-    else:
-        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, p0, guess.copy(), flags=flags, **lk)  # type: ignore[call-overload]
-        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(img, prev, p1, p0.copy(), flags=flags, **lk)  # type: ignore[call-overload]
-    ok = (st.reshape(-1) == 1) & (st_b.reshape(-1) == 1)
-    ok &= np.linalg.norm((pb - p0).reshape(-1, 2), axis=1) < fb_max_px
+    p1, ok = track_corners(prev, img, p0, fb_max_px, guess, **lk)
     if int(ok.sum()) < min_inliers:
         return nan3, 0, np.nan, False
     a = _bearings(p0.reshape(-1, 2)[ok], K, dist, model)
