@@ -504,6 +504,44 @@ def test_wide_start_feeds_the_first_frame_then_the_first_moved_far_enough_in_a_n
     assert (tr.state[[i for i in range(40) if i not in skipped]] == "ok").all()
 
 
+@pytest.mark.parametrize("retries", [1, 0])
+def test_a_wide_start_without_a_map_by_the_trajectory_start_is_tracked_again_with_every_frame(
+    monkeypatch: pytest.MonkeyPatch, retries: int
+) -> None:
+    """Stand-in: fed the wide pair (frame 1 missing), ORB-SLAM3 first initialises at frame 35,
+    after the trajectory start (30); fed every frame, it tracks them all."""
+    seen: list[list[int]] = []
+
+    def run_once(self: object, frames: object, *args: object) -> CameraTrack:
+        idx = [i for i, _ in frames]  # type: ignore[attr-defined]
+        seen.append(idx)
+        n = len(idx)
+        late = 1 not in idx
+        state = np.array(["not_initialized" if late and i < 35 else "ok" for i in idx])
+        T = _screw(np.array(idx))
+        T[state != "ok"] = np.nan
+        return CameraTrack(
+            "orbslam3", np.array(idx), T, state, np.full(n, 50), np.zeros(n), info={"map_segments": 1}
+        )
+
+    monkeypatch.setattr(O.OrbSlam3Backend, "_run_once", run_once)
+    frames = [(i, _shifted(3.0 * min(i, 20))) for i in range(40)]
+    params = {
+        "trajectory_start": 30,
+        "init_margin_frames": 5,
+        "calibration_baseline_m": 0.05,
+        "retries": retries,
+    }
+    tr = O.OrbSlam3Backend().run(frames, intrinsics(320, 240), params)
+    wide = [0, *range(6, 40)]  # as in the test above: frames 1-5 skipped
+    # retry 1 (more features) also gets the wide pair and is also late; then every frame
+    assert seen == [wide] * (1 + retries) + [list(range(40))]
+    info = tr.info["wide_start"]
+    assert info["used"] and "tracked again with every frame" in info["fallback"] and info["fallback_kept"]
+    assert info["skipped_frames"] == 0 and (tr.state == "ok").all()
+    assert tr.info["runs"]["chosen"] == 1 + retries
+
+
 @pytest.mark.slow
 def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
     """Known answer: the rendered camera path. 480x360, 25 calibration + 75 bending frames."""

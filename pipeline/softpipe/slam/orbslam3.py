@@ -413,6 +413,12 @@ def _tracked_from_start(track: CameraTrack, start: int) -> float:
     return float(np.mean(track.state[after] == "ok")) if np.any(after) else 0.0
 
 
+def _tracked_at(track: CameraTrack, start: int) -> bool:
+    """The first frame at or after ``start`` has a pose (ok or recently lost)."""
+    after = np.flatnonzero(track.frame >= start)
+    return bool(after.size) and str(track.state[after[0]]) in ("ok", "recently_lost")
+
+
 class _HeldFrames:
     """The frames of a camera, read once and held (up to ``budget_bytes``) to be fed again.
 
@@ -515,6 +521,7 @@ class _WideStart:
         self.info: dict[str, Any] = {"min_px": self._min_px, "used": False}
         self._it: Iterator[tuple[int, NDArray[np.uint8]]] | None = None
         self._feed: list[tuple[int, NDArray[np.uint8]]] = []
+        self._skipped_items: list[tuple[int, NDArray[np.uint8]]] = []
 
     def decide(self) -> None:
         """Read the frames up to ``last`` and decide what to feed; before ORB-SLAM3 starts."""
@@ -557,6 +564,7 @@ class _WideStart:
             self.info["reason"] = f"scene {depth:.2f} m away, beyond {self._near} m"
         else:
             self.skipped = [j for j, _ in held[:wide]]
+            self._skipped_items = held[:wide]
             self.info.update(used=True, second_frame=int(held[wide][0]), reason="")
             held = held[wide:]
         self._feed.extend(held)
@@ -570,6 +578,18 @@ class _WideStart:
         yield from feed
         del feed  # the held frames are not kept while the rest of the video is fed
         yield from self._it
+
+    def with_skipped(
+        self, fed: Iterable[tuple[int, NDArray[np.uint8]]]
+    ) -> Iterator[tuple[int, NDArray[np.uint8]]]:
+        """``fed`` (the frames :meth:`frames` gave, replayed) with the skipped frames put back."""
+        it = iter(fed)
+        first = next(it, None)
+        if first is None:
+            return
+        yield first
+        yield from self._skipped_items
+        yield from it
 
 
 class OrbSlam3Backend:
@@ -609,7 +629,8 @@ class OrbSlam3Backend:
         )
         # Decided before ORB-SLAM3 starts, so that it sees the frames at its usual pace.
         wide.decide()
-        held = _HeldFrames(wide.frames(), float(p["retry_memory_mb"]) * 1e6 if runs > 1 or retries else 0.0)
+        keep = runs > 1 or retries or wide.skipped  # frames fed again: runs, retries, wide-start fallback
+        held = _HeldFrames(wide.frames(), float(p["retry_memory_mb"]) * 1e6 if keep else 0.0)
         too_long = f"the frames exceed retry_memory_mb ({p['retry_memory_mb']} MB held at most)"
         results: list[CameraTrack] = []
         settings: list[dict[str, Any]] = []
@@ -636,6 +657,22 @@ class OrbSlam3Backend:
             if held.dropped:
                 retry_note = f"not retried: {too_long}"
                 break
+        wide_runs = [bool(wide.skipped)] * len(results)
+        if wide.skipped and not any(_tracked_at(r, start) for r in results):
+            # The wide pair did not give ORB-SLAM3 a map by the trajectory start (in a far scene a pair
+            # far apart can be refused): once more with every frame, as without the wide start.
+            if held.dropped:
+                wide.info["fallback"] = f"not tracked at the trajectory start; not tracked again: {too_long}"
+            else:
+                t_run = time.perf_counter()
+                results.append(
+                    self._run_once(wide.with_skipped(held.frames()), width, height, settings_text, p)
+                )
+                settings.append(
+                    {"n_features": int(p["n_features"]), "retry": 0, "s": time.perf_counter() - t_run}
+                )
+                wide_runs.append(False)
+                wide.info["fallback"] = "not tracked at the trajectory start: tracked again with every frame"
         fractions = [float(np.mean(r.state == "ok")) if len(r) else 0.0 for r in results]
         # A stopped retry had missed more frames than the best run: it never has the most ok frames.
         best = max(
@@ -658,12 +695,13 @@ class OrbSlam3Backend:
         }
         if retry_note:
             info["runs"]["note"] = retry_note
-        info["wide_start"] = dict(wide.info, skipped_frames=len(wide.skipped))
-        if stride > 1 or wide.skipped:
+        skipped = wide.skipped if wide_runs[best] else []
+        info["wide_start"] = dict(wide.info, skipped_frames=len(skipped), fallback_kept=not wide_runs[best])
+        if stride > 1 or skipped:
             track = fill_skipped(chosen, np.asarray(every, np.int64), info, stride)
-            if wide.skipped:
+            if skipped:
                 # Held back before the map existed: not initialised, never a pose.
-                rows = np.searchsorted(track.frame, np.asarray(wide.skipped, np.int64))
+                rows = np.searchsorted(track.frame, np.asarray(skipped, np.int64))
                 state, T, map_id = track.state.copy(), track.T_slam_C.copy(), track.map_id.copy()
                 state[rows], T[rows], map_id[rows] = "not_initialized", np.nan, -1
                 track = replace(track, state=state, T_slam_C=T, map_id=map_id)
