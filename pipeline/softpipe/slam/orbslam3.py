@@ -92,7 +92,7 @@ DEFAULTS: dict[str, Any] = {
     # mapping keeps up, the map stops growing and tracking dies once the view leaves it.
     "pace_fps": 20.0,
     # Track every stride-th frame from the trajectory start on (1: every frame); the frames between
-    # two tracked ones get the SE(3) interpolation of their poses (see _fill_skipped).
+    # two tracked ones get the SE(3) interpolation of their poses (see softpipe.slam.base.fill_skipped).
     "stride": 1,
     # Runs again (up to this many times) while the best run so far tracked fewer than retry_below of
     # the fed frames from trajectory_start on; retry j extracts n_features * RETRY_FEATURE_FACTORS[j]
@@ -496,9 +496,10 @@ class _WideStart:
     displacement says how far the scene is (``fx * baseline_m / displacement``); when it is within
     ``near_m``, the first frame is followed directly by the first held frame whose corners had
     moved ``min_px``, so that the initialiser sees a wide baseline, and the frames between are
-    never fed (``skipped``). Otherwise (a far scene, where a wide pair leaves too many points
-    without parallax and the initialiser refused it in the rooms of paper-sim; corners lost; no
-    baseline) every frame is fed in order, as without this step. No library call does this:
+    not fed (``skipped``; :meth:`with_skipped` puts them back for a run with every frame).
+    Otherwise (a far scene, where a wide pair leaves too many points without parallax and the
+    initialiser refused it in the rooms of paper-sim; corners lost; no baseline) every frame is
+    fed in order, as without this step. No library call does this:
     ORB-SLAM3 takes no initial frame pair from outside.
     """
 
@@ -517,7 +518,6 @@ class _WideStart:
         self._fx = float(fx)
         self._baseline = None if baseline_m is None else float(baseline_m)
         self._near = float(near_m)
-        self.skipped: list[int] = []
         self.info: dict[str, Any] = {"min_px": self._min_px, "used": False}
         self._it: Iterator[tuple[int, NDArray[np.uint8]]] | None = None
         self._feed: list[tuple[int, NDArray[np.uint8]]] = []
@@ -563,7 +563,6 @@ class _WideStart:
         elif depth > self._near:
             self.info["reason"] = f"scene {depth:.2f} m away, beyond {self._near} m"
         else:
-            self.skipped = [j for j, _ in held[:wide]]
             self._skipped_items = held[:wide]
             self.info.update(used=True, second_frame=int(held[wide][0]), reason="")
             held = held[wide:]
@@ -578,6 +577,11 @@ class _WideStart:
         yield from feed
         del feed  # the held frames are not kept while the rest of the video is fed
         yield from self._it
+
+    @property
+    def skipped(self) -> list[int]:
+        """Indices of the frames the wide start leaves out (none when it is not used)."""
+        return [i for i, _ in self._skipped_items]
 
     def with_skipped(
         self, fed: Iterable[tuple[int, NDArray[np.uint8]]]
