@@ -168,6 +168,8 @@ def test_settings_yaml_reads_back_in_opencv(tmp_path: Path) -> None:
         ({"init_parallax_deg": -1}, ArgumentError, r"init_parallax_deg: found -1; expected 0 \(off\) to 45"),
         ({"init_near_m": 0}, ArgumentError, r"init_near_m: found 0; expected a distance > 0"),
         ({"calibration_baseline_m": -0.05}, ArgumentError, r"calibration_baseline_m: found -0.05"),
+        ({"pace": "fast"}, ArgumentError, r"pace: found 'fast'; expected one of mapper, rate, none"),
+        ({"pace_fps": -1}, ArgumentError, r"pace_fps: found -1; expected a number >= 0"),
     ],
 )
 def test_bad_params(params: dict[str, object], error: type[Exception], match: str) -> None:
@@ -575,6 +577,11 @@ def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
     # overloaded; a wrong convention or a misplaced reference frame is off by 10 degrees or more.
     assert ang.max() < 5.0, ang.max()
     assert tr.info["timings"]["frames_per_s"] > 0 and tr.keyframe is not None and tr.keyframe.sum() >= 3
+    # Fed as ORB-SLAM3's threads allowed (the default): its local mapping and loop closing threads
+    # were found and worked while frames waited for them.
+    pace = tr.info["pace"]
+    assert pace["mode"] == "mapper" and pace["threads"] >= 2 and pace["frames"] == 100
+    assert pace["busy_frames"] >= 1 and pace["threads_cpu_s"] > 0
 
 
 @dataclass(frozen=True, eq=False)

@@ -37,8 +37,10 @@ vocabulary (docs/slam-backends.md has the measurements), and what fixes it:
   camera's rotation-dominated sweep then leaves the initial map behind. softpipe's default
   vocabulary has L = 6 (k = 5: 25 groups of features).
 - The feeding rate. The monocular tracker only inserts a keyframe while local mapping is idle;
-  fed as fast as it tracks on two shared cores, local mapping rarely is. ``pace_fps`` (20/s by
-  default, as ORB-SLAM3's own example programs pace frames at the camera rate) leaves it time.
+  fed as fast as it tracks on two shared cores, local mapping rarely is. ``pace: rate`` feeds
+  ``pace_fps`` (20) frames a second at most, as ORB-SLAM3's own example programs pace frames at the
+  camera rate; ``pace: mapper`` (the default) as well, and each frame sooner once ORB-SLAM3's own
+  threads are idle (softpipe.slam.pacing), where the tracker has no reason to wait.
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ from softpipe.slam.base import (
     strided,
     to_gray,
 )
+from softpipe.slam.pacing import PACE_MODES, ThreadWatch, make_pacer
 from softpipe.slam.vocab import DEFAULT_VOCABULARY
 
 NAME = "orbslam3"
@@ -87,9 +90,12 @@ DEFAULTS: dict[str, Any] = {
     "runs": 1,  # repeat the SLAM run this many times and keep one (see module docstring)
     "trajectory_start": 0,  # frame index where the trajectory starts (t0): its map is kept
     "refine": True,  # refine poses with ORB-SLAM3's final trajectory export
-    # Feed frames no faster than this many per second (0: as fast as the tracker goes). ORB-SLAM3's
-    # monocular tracker refuses new keyframes while local mapping is busy; fed faster than local
-    # mapping keeps up, the map stops growing and tracking dies once the view leaves it.
+    # How frames are fed (softpipe.slam.pacing). ORB-SLAM3's monocular tracker refuses new keyframes
+    # while local mapping is busy; fed faster than local mapping keeps up, the map stops growing and
+    # tracking dies once the view leaves it. "rate": pace_fps frames a second at most; "mapper": as
+    # "rate", and sooner whenever ORB-SLAM3's own threads are idle; "none": as fast as the tracker
+    # goes (so is pace_fps 0 with "rate").
+    "pace": "mapper",
     "pace_fps": 20.0,
     # Track every stride-th frame from the trajectory start on (1: every frame); the frames between
     # two tracked ones get the SE(3) interpolation of their poses (see softpipe.slam.base.fill_skipped).
@@ -261,6 +267,12 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
         raise ArgumentError(
             f"estimate.orbslam3.calibration_baseline_m: found {base}; expected a length > 0 (m) or null"
         )
+    if p["pace"] not in PACE_MODES:
+        raise ArgumentError(
+            f"estimate.orbslam3.pace: found {p['pace']!r}; expected one of {', '.join(PACE_MODES)}"
+        )
+    if not float(p["pace_fps"]) >= 0.0:
+        raise ArgumentError(f"estimate.orbslam3.pace_fps: found {p['pace_fps']}; expected a number >= 0")
     if not 0.0 <= float(p["retry_below"]) <= 1.0:
         raise ArgumentError(f"estimate.orbslam3.retry_below: found {p['retry_below']}; expected 0..1")
     if int(p["min_th_fast"]) > int(p["ini_th_fast"]):
@@ -735,7 +747,6 @@ class OrbSlam3Backend:
         import pyorbslam3
 
         fps = float(p["fps"])
-        pace = float(p["pace_fps"])
         idx: list[int] = []
         states: list[str] = []
         poses: list[NDArray[np.float64]] = []
@@ -752,7 +763,9 @@ class OrbSlam3Backend:
             with _stdout_to(log), log.open("r", errors="replace") as reader:
                 t0 = time.perf_counter()
                 try:
-                    slam = pyorbslam3.Slam(p["vocabulary"], settings, pyorbslam3.Sensor.MONOCULAR, False)
+                    slam, threads = ThreadWatch.started_by(
+                        lambda: pyorbslam3.Slam(p["vocabulary"], settings, pyorbslam3.Sensor.MONOCULAR, False)
+                    )
                 except Exception as err:  # the C++ side raises plain RuntimeErrors
                     raise SlamError(f"ORB-SLAM3 could not start with {p['vocabulary']}: {err}") from err
                 timings["load_s"] = time.perf_counter() - t0
@@ -765,6 +778,8 @@ class OrbSlam3Backend:
                 seg = 0
                 misses = 0
                 stopped = False
+                pacing: dict[str, Any] = {}
+                pacer = make_pacer(str(p["pace"]), float(p["pace_fps"]), threads)
                 try:
                     t0 = time.perf_counter()
                     for i, gray in frames:
@@ -775,12 +790,9 @@ class OrbSlam3Backend:
                             raise ArgumentError(
                                 f"{NAME}: frame {i} after frame {idx[-1]}; expected increasing frames"
                             )
-                        if pace > 0:
-                            # Wall-clock pacing, as ORB-SLAM3's own example programs do.
-                            wait = t0 + len(idx) / pace - time.perf_counter()
-                            if wait > 0:
-                                time.sleep(wait)
+                        pacer.before()
                         res = slam.track_monocular(gray, i / fps)
+                        pacer.after()
                         seg, new_events = map_events(reader.read(), i, seg, started=bool(states))
                         events.extend(new_events)
                         state = _STATE.get(res.state.name, "lost")
@@ -800,6 +812,7 @@ class OrbSlam3Backend:
                                 segment[-1] = -1
                         misses += states[-1] != "ok"
                     timings["track_s"] = time.perf_counter() - t0
+                    pacing = pacer.info()
                 finally:
                     t0 = time.perf_counter()
                     slam.shutdown()
@@ -839,6 +852,7 @@ class OrbSlam3Backend:
             settings_text=settings_text,
             T_kf=T_kf,
             stopped=stopped,
+            pacing=pacing,
         )
 
     def _assemble(
@@ -859,6 +873,7 @@ class OrbSlam3Backend:
         settings_text: str,
         T_kf: NDArray[np.float64] | None = None,
         stopped: bool = False,
+        pacing: dict[str, Any] | None = None,
     ) -> CameraTrack:
         n = len(frame)
         fps = float(p["fps"])
@@ -945,6 +960,7 @@ class OrbSlam3Backend:
             "refine": info_refine,
             "log_tail": log_tail,
             "stopped_early": stopped,  # a retry stopped once it could no longer beat the best run
+            "pace": pacing or {},
         }
         return CameraTrack(
             NAME, frame, T, state, np.asarray(points, np.int64), map_id, map_points, keyframe, info

@@ -1,0 +1,156 @@
+"""softpipe.slam.pacing: the threads' CPU clocks, idle detection and the fixed rate."""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+import pytest
+
+from softpipe.slam.pacing import (
+    MapperPacer,
+    NoPacer,
+    RatePacer,
+    ThreadWatch,
+    make_pacer,
+    thread_cpu_clock,
+    thread_ids,
+)
+
+linux = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc and Linux CPU clocks")
+
+
+def _spin(seconds: float) -> None:
+    end = time.thread_time() + seconds
+    while time.thread_time() < end:
+        pass
+
+
+class _Worker:
+    """A thread that, on each ``go()``, works (spins) for ``busy_s`` of CPU, then sleeps again."""
+
+    def __init__(self, busy_s: float) -> None:
+        self.busy_s = busy_s
+        self.go_event = threading.Event()
+        self.stop = False
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self.stop:
+            if self.go_event.wait(0.003):  # polls like ORB-SLAM3's local mapping
+                self.go_event.clear()
+                _spin(self.busy_s)
+                self.done.set()
+
+    def go(self) -> None:
+        self.done.clear()
+        self.go_event.set()
+
+
+@linux
+def test_the_cpu_clock_of_a_thread_by_its_kernel_id_is_the_one_pthread_gives() -> None:
+    box: dict[str, int] = {}
+    ready, finish = threading.Event(), threading.Event()
+
+    def work() -> None:
+        box["tid"] = threading.get_native_id()
+        _spin(0.05)
+        ready.set()
+        finish.wait()
+
+    t = threading.Thread(target=work)
+    t.start()
+    ready.wait()
+    ours = time.clock_gettime_ns(thread_cpu_clock(box["tid"]))
+    theirs = time.clock_gettime_ns(time.pthread_getcpuclockid(t.ident))  # type: ignore[arg-type]
+    alive = thread_ids()
+    finish.set()
+    t.join()
+    assert ours >= 0.05e9
+    assert abs(ours - theirs) < 5e6  # read one after the other: the same clock
+    assert box["tid"] in alive  # a kernel id of this process
+
+
+@linux
+def test_started_by_watches_the_threads_started_meanwhile() -> None:
+    worker = _Worker(0.01)
+    _, watch = ThreadWatch.started_by(worker.thread.start)
+    try:
+        assert watch.tids == [worker.thread.native_id]
+        before = watch.cpu_ns()
+        worker.go()
+        assert worker.done.wait(2.0)
+        assert watch.cpu_ns() - before >= 0.01e9
+    finally:
+        worker.stop = True
+        worker.thread.join()
+
+
+@linux
+def test_the_mapper_pacer_waits_while_the_threads_work_and_not_after() -> None:
+    worker = _Worker(0.15)
+    _, watch = ThreadWatch.started_by(worker.thread.start)
+    try:
+        pacer = MapperPacer(watch, max_interval_s=2.0)
+        pacer.before()  # the first frame is fed at once
+        pacer.after()
+        worker.go()  # a "keyframe": 150 ms of work, picked up within 3 ms
+        t0 = time.perf_counter()
+        pacer.before()
+        waited = time.perf_counter() - t0
+        assert worker.done.is_set()  # fed only once the work was done
+        assert 0.14 <= waited < 1.0
+        pacer.after()
+        t0 = time.perf_counter()
+        pacer.before()  # nothing to do: fed after one idle window
+        assert time.perf_counter() - t0 < 0.05
+        info = pacer.info()
+        assert info["frames"] == 3 and info["busy_frames"] == 1 and info["interval_frames"] == 0
+        assert info["threads_cpu_s"] >= 0.14
+    finally:
+        worker.stop = True
+        worker.thread.join()
+
+
+@linux
+def test_the_mapper_pacer_feeds_no_later_than_its_interval() -> None:
+    worker = _Worker(1.0)
+    _, watch = ThreadWatch.started_by(worker.thread.start)
+    try:
+        pacer = MapperPacer(watch, max_interval_s=0.1)
+        pacer.before()
+        pacer.after()
+        worker.go()
+        t0 = time.perf_counter()
+        pacer.before()
+        waited = time.perf_counter() - t0
+        assert not worker.done.is_set()  # still working, fed on the interval
+        assert 0.08 <= waited < 0.5
+        assert pacer.info()["interval_frames"] == 1
+    finally:
+        worker.stop = True
+        worker.thread.join()
+
+
+def test_the_rate_pacer_keeps_the_rate() -> None:
+    pacer = RatePacer(50.0)
+    t0 = time.perf_counter()
+    for _ in range(6):
+        pacer.before()
+        pacer.after()
+    assert time.perf_counter() - t0 >= 5 / 50.0 - 1e-3  # frame k no earlier than k / 50 s
+    assert pacer.info()["mode"] == "rate"
+
+
+def test_make_pacer_modes_and_fallback() -> None:
+    assert isinstance(make_pacer("none", 20.0, None), NoPacer)
+    assert isinstance(make_pacer("rate", 0.0, None), NoPacer)
+    assert isinstance(make_pacer("rate", 20.0, None), RatePacer)
+    fallback = make_pacer("mapper", 20.0, ThreadWatch([]))
+    assert isinstance(fallback, RatePacer)
+    assert "no threads of the SLAM system" in fallback.info()["note"]
+    assert isinstance(make_pacer("mapper", 0.0, None), NoPacer)
+    with pytest.raises(ValueError, match="pace: found 'fast'; expected one of mapper, rate, none"):
+        make_pacer("fast", 20.0, None)
