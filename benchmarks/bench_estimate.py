@@ -1,6 +1,6 @@
 """Throughput of the whole estimate stage (JSON on stdout): frames/s per backend and resolution.
 
-    python benchmarks/bench_estimate.py [--backends orbslam3,colmap] [--variant stride=1,pace_fps=0 ...]
+    python benchmarks/bench_estimate.py [--backends orbslam3,colmap] [--variant stride=1,pace=none ...]
         [--colmap-frames 40] [--keep DIR]
 
 Clips: the paper-sim trial sim_traj2_L030_p0 (60 calibration + 120 trajectory frames, room scene)
@@ -9,12 +9,12 @@ trial folders and ingested; then ``run_estimate`` is timed, which decodes the H.
 SLAM (in its child process, as in production), aligns to S0 and projects onto the PCC model.
 frames/s = frames in the video / wall time of run_estimate, decode and process start included.
 
-ORB-SLAM3 is run with its defaults (every frame, fed at no more than ``estimate.orbslam3.pace_fps``
-= 20 a second: the stage cannot go faster than that by design, see softpipe.slam.orbslam3) and
-with each ``--variant`` (``estimate.orbslam3`` keys, comma-separated ``key=value``; by default
-unpaced, ``pace_fps=0``, and every second frame, ``stride=2``). COLMAP runs on a short clip
-(``--colmap-frames`` frames: 2/3 calibration move, 1/3 trajectory) at 640x480 only: it is offline
-SfM at about a second a frame.
+ORB-SLAM3 is run with its defaults (every frame, fed as soon as its own threads are idle and at
+least 20 a second, ``estimate.orbslam3.pace: mapper``, see softpipe.slam.pacing) and with each
+``--variant`` (``estimate.orbslam3`` keys, comma-separated ``key=value``; by default the fixed rate
+of 20 a second, ``pace=rate``, unpaced, ``pace=none``, and every second frame, ``stride=2``).
+COLMAP runs on a short clip (``--colmap-frames`` frames: 2/3 calibration move, 1/3 trajectory) at
+640x480 only: it is offline SfM at about a second a frame.
 Targets for ORB-SLAM3 on a 2-core machine: >= 30 frames/s at 640x480 and >= 15 at 960x540.
 Figures measured on a shared machine are provisional.
 """
@@ -79,14 +79,18 @@ def _time_estimate(interim: Path, out: Path, values: dict[str, Any]) -> dict[str
     }
 
 
-def _variant(text: str) -> dict[str, float]:
-    """``'stride=1,pace_fps=0'`` -> ``{'stride': 1, 'pace_fps': 0.0}`` (integers stay integers)."""
-    out: dict[str, float] = {}
+def _variant(text: str) -> dict[str, float | str]:
+    """``'stride=1,pace=rate'`` -> ``{'stride': 1, 'pace': 'rate'}`` (numbers become numbers)."""
+    out: dict[str, float | str] = {}
     for item in text.split(","):
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
             raise SystemExit(f"--variant {text!r}: expected comma-separated key=value items, found {item!r}")
-        out[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else float(value)
+        value = value.strip()
+        try:
+            out[key.strip()] = int(value) if value.lstrip("-").isdigit() else float(value)
+        except ValueError:
+            out[key.strip()] = value
     return out
 
 
@@ -98,14 +102,14 @@ def main(argv: list[str] | None = None) -> int:
         "--variant",
         action="append",
         default=None,
-        help="ORB-SLAM3 parameters to time beside the defaults, e.g. 'stride=2' or 'stride=2,pace_fps=30' "
-        "(repeatable; default: pace_fps=0 and stride=2)",
+        help="ORB-SLAM3 parameters to time beside the defaults, e.g. 'stride=2' or 'stride=2,pace=none' "
+        "(repeatable; default: pace=rate, pace=none and stride=2)",
     )
     ap.add_argument("--colmap-frames", type=int, default=40)
     ap.add_argument("--keep", type=Path, default=None, help="keep the clips and outputs in this folder")
     a = ap.parse_args(argv)
     backends = a.backends.split(",")
-    variants = [{}] + [_variant(v) for v in (a.variant or ["pace_fps=0", "stride=2"])]
+    variants = [{}] + [_variant(v) for v in (a.variant or ["pace=rate", "pace=none", "stride=2"])]
     with tempfile.TemporaryDirectory(prefix="bench_estimate_") as tmp:
         work = a.keep or Path(tmp)
         results: list[dict[str, Any]] = []

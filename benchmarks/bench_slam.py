@@ -4,7 +4,8 @@ The sequence is the rendered bending-tip camera of tests/test_orbslam3.py (30 ca
 bending frames). "decode excluded" feeds frames already in memory; "decode included" writes them
 to an H.264 file once (softpipe.sources.video.write_video) and decodes it while the backend runs
 (softpipe.sources.video.iter_frames), timed together. ORB-SLAM3 runs with its default pacing
-(``pace_fps``) and unpaced (``pace_fps = 0``, the tracker's own speed). COLMAP is measured on
+(``pace: mapper``), at the fixed rate (``pace: rate``) and unpaced (``pace: none``, the tracker's
+own speed). COLMAP is measured on
 ``--colmap-frames`` frames spread evenly over the sequence (offline SfM: about a second a frame).
 
     python benchmarks/bench_slam.py                 # all
@@ -65,8 +66,9 @@ def main() -> None:
                 variants: list[tuple[str, dict]] = []
                 subset = frames
                 if backend == "orbslam3":
-                    variants = [(f"pace_fps={ORB_DEFAULTS['pace_fps']:g}", {"trajectory_start": 30}),
-                                ("pace_fps=0", {"trajectory_start": 30, "pace_fps": 0.0})]  # fmt: skip
+                    variants = [(f"pace={ORB_DEFAULTS['pace']}", {"trajectory_start": 30}),
+                                ("pace=rate", {"trajectory_start": 30, "pace": "rate"}),
+                                ("pace=none", {"trajectory_start": 30, "pace": "none"})]  # fmt: skip
                 elif backend == "colmap":
                     step = max(1, len(frames) // args.colmap_frames)
                     subset = frames[::step][: args.colmap_frames]  # spans the whole motion

@@ -53,7 +53,7 @@ def main() -> None:
             V.write_text(V.build_vocabulary(sets, k, L), path)
             build_s = time.perf_counter() - t0
         voc = V.read_text(path)
-        params = {"vocabulary": path, "pace_fps": args.pace_fps, "trajectory_start": n_calib}
+        params = {"vocabulary": path, "pace": "rate", "pace_fps": args.pace_fps, "trajectory_start": n_calib}
         load = OrbSlam3Backend().run([], intr, params).info["timings"]["load_s"]
         runs = []
         for _ in range(args.runs):

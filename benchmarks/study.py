@@ -285,7 +285,7 @@ def run_study(
     """Simulate the selected trials (missing ones only), run ingest/estimate/evaluate/report, summarise.
 
     ``estimate_overrides``: extra keys of the ``estimate`` params group (nested dicts merged), e.g.
-    ``{"orbslam3": {"pace_fps": 0}}``.
+    ``{"orbslam3": {"pace": "none"}}``.
     """
     if backend not in BACKENDS:
         raise ConfigError(f"--backend: found {backend!r}; expected one of {list(BACKENDS)}")
@@ -439,12 +439,12 @@ def _pct(v: float | None) -> str:
 
 
 def parse_sets(items: list[str]) -> dict[str, Any]:
-    """``["orbslam3.pace_fps=0", "lambda_R=0.5"]`` -> nested dict of estimate params (YAML values)."""
+    """``["orbslam3.pace=none", "lambda_R=0.5"]`` -> nested dict of estimate params (YAML values)."""
     out: dict[str, Any] = {}
     for item in items:
         key, sep, text = item.partition("=")
         if not sep or not key:
-            raise ConfigError(f"--set: found {item!r}; expected KEY=VALUE, e.g. orbslam3.pace_fps=0")
+            raise ConfigError(f"--set: found {item!r}; expected KEY=VALUE, e.g. orbslam3.pace=none")
         node = out
         *parents, leaf = key.split(".")
         for part in parents:
@@ -466,7 +466,7 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="an estimate parameter for this study, e.g. orbslam3.pace_fps=0 (repeatable)",
+        help="an estimate parameter for this study, e.g. orbslam3.pace=rate (repeatable)",
     )
     ap.add_argument("--reuse-raw", type=Path, default=None, help="another study folder's raw/ to link from")
     ap.add_argument("--no-report", action="store_true", help="skip the report stage")

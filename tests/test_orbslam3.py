@@ -321,9 +321,9 @@ def test_a_run_that_cannot_beat_the_best_stops_feeding() -> None:
     K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
     text = O.settings_yaml(320, 240, K, np.zeros(4), p)
     backend = O.OrbSlam3Backend()
-    stopped = backend._run_once(iter(frames), 320, 240, text, {**p, "pace_fps": 0.0}, 2)
+    stopped = backend._run_once(iter(frames), 320, 240, text, {**p, "pace": "none"}, 2)
     assert len(stopped) == 3 and stopped.info["stopped_early"] is True
-    whole = backend._run_once(iter(frames), 320, 240, text, {**p, "pace_fps": 0.0})
+    whole = backend._run_once(iter(frames), 320, 240, text, {**p, "pace": "none"})
     assert len(whole) == 12 and whole.info["stopped_early"] is False
     assert set(whole.state.tolist()) == {"not_initialized"}
 
