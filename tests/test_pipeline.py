@@ -143,6 +143,75 @@ def test_a_calibration_scale_far_from_the_scene_depth_is_warned_about(
         assert f"{ratio:.2g} times the scene depth its image motion shows ({depth_m:.2g} m" in hits[0]
 
 
+@pytest.mark.parametrize(("retry_scale", "kept"), [(7.3, "retry"), (0.5, "first"), (None, None)])
+def test_a_map_scaled_far_from_the_scene_depth_is_tracked_again(
+    tiny_raw: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    retry_scale: float | None,
+    kept: str | None,
+) -> None:
+    """ORB-SLAM3 stand-in: the true poses in a map of 1 unit per metre (calibration scale 1 m per
+    unit, 7 times the 0.14 m the move's image motion showed), then in a map of 7.3 (0.137 m per
+    unit, ratio 0.98) or of 0.5 (2 m per unit, ratio 14): the run nearer the scene depth is kept.
+    ``None``: scale_retry off, one run."""
+    from scipy.spatial.transform import Rotation
+
+    import softpipe.stages.estimate as E
+    from softpipe.slam.base import CameraTrack
+    from softpipe.stages.ingest import IngestParams, run_ingest
+
+    interim = tmp_path / "interim"
+    run_ingest(tiny_raw / "tiny", IngestParams(), interim)
+    truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
+    T_true = transform_from_pose7(truth[POSE].to_numpy())
+    R = Rotation.from_rotvec([0.3, -1.1, 0.4]).as_matrix()
+
+    def in_map(s: float) -> np.ndarray:
+        T = T_true.copy()
+        T[:, :3, :3] = R @ T_true[:, :3, :3]
+        T[:, :3, 3] = s * (T_true[:, :3, 3] @ R.T) + [0.2, -0.1, 0.5]
+        return T
+
+    runs = [in_map(1.0), in_map(retry_scale or 1.0)]
+    calls: list[dict[str, object]] = []
+
+    def fake_backend(backend: str, video: object, intr: object, params: dict, **kw: object) -> CameraTrack:
+        calls.append(dict(params))
+        n = len(T_true)
+        info = {"wide_start": {"scene_depth_m": 0.14}}
+        return CameraTrack(
+            "orbslam3",
+            np.arange(n),
+            runs[len(calls) - 1],
+            np.full(n, "ok"),
+            np.full(n, 100),
+            np.zeros(n, int),
+            info=info,
+        )
+
+    monkeypatch.setattr(E, "_run_backend", fake_backend)
+    params = E.EstimateParams(backend="orbslam3", bridge_lost=False, scale_retry=retry_scale is not None)
+    res = E.run_estimate(interim, params, tmp_path / "processed")
+    info = res.cameras["tip"]
+    if retry_scale is None:
+        assert len(calls) == 1 and "kinematic_retry" not in info
+        assert info["scale_diagnostics"]["scale_to_depth"] == pytest.approx(1 / 0.14, rel=1e-3)
+        return
+    retry = info["kinematic_retry"]
+    assert len(calls) == 2 and calls[1]["n_features"] == 1250
+    assert retry["reasons"] == ["scale_to_depth"] and retry["kept"] == kept
+    assert retry["scale_to_depth"] == pytest.approx(1 / 0.14, rel=1e-3)
+    assert retry["scale_to_depth_retry"] == pytest.approx(1 / (retry_scale * 0.14), rel=1e-3)
+    kept_scale = retry_scale if kept == "retry" else 1.0
+    assert info["scale"] == pytest.approx(1 / kept_scale, rel=1e-3)
+    slam = pd.read_parquet(tmp_path / "processed" / "slam.parquet")
+    assert np.allclose(slam[["slam_tx", "slam_ty", "slam_tz"]].to_numpy(), runs[kept == "retry"][:, :3, 3])
+    warned = [w for w in res.warnings if "tracked again with 1250 features" in w]
+    assert len(warned) == 1 and "calibration scale was 7.1 times the scene depth" in warned[0]
+    assert f"kept the {'retry' if kept == 'retry' else 'first run'}" in warned[0]
+
+
 @pytest.mark.parametrize("bridge", [True, False])
 def test_frames_missing_from_slam_are_bridged_by_rotation_odometry(
     tiny_raw: Path, tmp_path: Path, bridge: bool

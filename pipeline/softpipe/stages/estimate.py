@@ -125,6 +125,12 @@ class EstimateParams(BaseModel):
         "this (f_t + 0.4 f_R, m) is tracked once more with another feature count; the better fit is kept "
         "(0: never)",
     )
+    scale_retry: bool = Field(
+        True,
+        description="orbslam3: a camera whose calibration scale is off the scene depth its move shows by "
+        "more than a factor 2 (a badly initialised map) is tracked once more with another feature count; "
+        "the run whose scale is nearer the scene depth is kept",
+    )
     backbone_samples: int = Field(20, ge=2, le=200, description="backbone points per segment")
     orbslam3: dict[str, Any] = Field(default_factory=dict, description="ORB-SLAM3 backend parameters")
     colmap: dict[str, Any] = Field(default_factory=dict, description="COLMAP backend parameters")
@@ -609,6 +615,14 @@ def _segment_cost(res: Any, segment: int) -> float:
     return float(c.mean()) if c.size else math.nan
 
 
+def _scale_off(info: dict[str, Any]) -> float | None:
+    """How far (|log|) a camera's calibration scale is from its scene depth, or None when not measured."""
+    ratio = (info.get("scale_diagnostics") or {}).get("scale_to_depth")
+    if ratio is None or not np.isfinite(ratio) or not ratio > 0:
+        return None
+    return abs(math.log(float(ratio)))
+
+
 def _retry_overrides(params: EstimateParams, info: dict[str, Any]) -> dict[str, Any]:
     """ORB-SLAM3 parameters for a kinematic retry: the next feature count after the runs already made."""
     from softpipe.slam.orbslam3 import DEFAULTS, retry_n_features
@@ -929,14 +943,25 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             process_camera(ci, {}, alongside)
     res, frames_traj, t_traj, ref_cam = project_all()
     # Kinematics-aware check of the SLAM run: a camera whose poses the PCC model fits badly (mean
-    # projection cost over its segment above kinematic_retry_cost) is tracked once more with another
-    # number of ORB features, and the run whose poses fit better is kept. No ground truth is read.
-    for k, ci in enumerate(order if params.kinematic_retry_cost > 0 and params.backend == "orbslam3" else []):
+    # projection cost over its segment above kinematic_retry_cost), or whose calibration scale is off
+    # the scene depth of its move by more than SCALE_DEPTH_WARN (scale_retry), is tracked once more
+    # with another number of ORB features, and the retry is kept when it does better on what sent
+    # it. No ground truth is read.
+    off_band = math.log(SCALE_DEPTH_WARN)
+    for k, ci in enumerate(order if params.backend == "orbslam3" else []):
         name = spec.cameras[ci].name
         cost = _segment_cost(res, robot.cameras[ci].segment)
-        if not cost > params.kinematic_retry_cost:
+        off = _scale_off(cam_info[name])
+        reasons = []
+        if params.kinematic_retry_cost > 0 and cost > params.kinematic_retry_cost:
+            reasons.append("cost")
+        if params.scale_retry and off is not None and off > off_band:
+            reasons.append("scale_to_depth")
+        if not reasons:
             continue
-        record: dict[str, Any] = {"cost": cost, "threshold": params.kinematic_retry_cost}
+        record: dict[str, Any] = {"reasons": reasons, "cost": cost, "threshold": params.kinematic_retry_cost}
+        if off is not None:
+            record["scale_to_depth"] = cam_info[name]["scale_diagnostics"]["scale_to_depth"]
         # Later cameras whose kinematic scale was fitted on this camera's poses: their scale (and what
         # follows from it) is redone on their own SLAM track after the retry.
         redo = [
@@ -949,6 +974,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         saved_cams = {c: (cam_info[c], slam_rows[c], s0_poses[c], cam_warnings[c]) for c in names}
         saved_timings = dict(timings)
         overrides = _retry_overrides(params, cam_info[name])
+        off_again: float | None = None
         try:
             with contextlib.ExitStack() as alongside:
                 process_camera(ci, overrides, alongside)
@@ -956,9 +982,17 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                     process_camera(cj, {}, alongside)
             again = project_all()
             cost_again = _segment_cost(again[0], robot.cameras[ci].segment)
+            off_again = _scale_off(cam_info[name])
         except (SlamError, ProjectionError) as err:  # the first run stands; the reason is recorded
             again, cost_again, record["error"] = None, math.nan, str(err)
-        keep = again is not None and cost_again < cost
+        better = {
+            "cost": cost_again < cost,
+            # a retry scaled another way (from the kinematics) has no ratio: it is not nearer
+            "scale_to_depth": off is not None and off_again is not None and off_again < off,
+        }
+        keep = again is not None and all(better[r] for r in reasons)
+        if off_again is not None:
+            record["scale_to_depth_retry"] = cam_info[name]["scale_diagnostics"]["scale_to_depth"]
         if keep:
             assert again is not None
             res, frames_traj, t_traj, ref_cam = again
@@ -975,10 +1009,21 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             "cost_retry": cost_again,
             "kept": "retry" if keep else "first",
         }
+        why = []
+        if "cost" in reasons:
+            why.append(
+                f"the SLAM poses fitted the PCC model badly (mean cost {cost:.3g} > "
+                f"{params.kinematic_retry_cost:g}; retry {cost_again:.3g})"
+            )
+        if "scale_to_depth" in reasons:
+            after = record.get("scale_to_depth_retry")
+            why.append(
+                f"its calibration scale was {record['scale_to_depth']:.2g} times the scene depth (retry "
+                + (f"{after:.2g})" if after is not None else "not scaled by the move)")
+            )
         cam_warnings[name].append(
-            f"camera {name}: the SLAM poses fitted the PCC model badly (mean cost {cost:.3g} > "
-            f"{params.kinematic_retry_cost:g}); tracked again with {overrides['n_features']} features "
-            f"(mean cost {cost_again:.3g}): kept the {'retry' if keep else 'first run'}"
+            f"camera {name}: {'; '.join(why)}; tracked again with {overrides['n_features']} features: "
+            f"kept the {'retry' if keep else 'first run'}"
         )
     for ci in order:
         warnings.extend(cam_warnings[spec.cameras[ci].name])
