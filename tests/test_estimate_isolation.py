@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -74,3 +75,21 @@ def test_calibration_moves_that_cannot_set_the_scale_are_named() -> None:
         _implausible_move({"straightness": 0.9, "rotation_change_rad": 0.6})
     )
     assert "barely moves" in str(_implausible_move({"straightness": float("nan")}))
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="the fork server is measured where CI runs it")
+def test_children_come_from_a_fork_server_with_the_work_imported_and_nothing_of_the_parent() -> None:
+    """Two children: forked by the same server (not by this process), which has imported the
+    workers' modules; neither has pandas, which this process (the test session) has imported."""
+    import pandas  # noqa: F401  (in this process, so that its absence in the children means something)
+
+    from softpipe.stages.workers import PRELOAD, context
+    from tests._children import modules_child
+
+    assert context().get_start_method() == "forkserver"
+    first, second = _run(modules_child), _run(modules_child)
+    assert first[1] == second[1] != os.getpid()  # the same parent, the fork server
+    for _, _, modules in (first, second):
+        assert {"softpipe.stages.workers", "softpipe.slam.orbslam3", "softpipe.sources.video"} <= set(modules)
+        assert "pandas" not in modules and "softpipe.stages.estimate" not in modules
+    assert "softpipe.stages.workers" in PRELOAD

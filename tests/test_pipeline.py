@@ -263,16 +263,17 @@ def test_rotation_odometry_run_alongside_gives_the_same_rotations(tiny_raw: Path
     """The odometry's child process (nice 19, started beside SLAM) against the same call in-process."""
     from softpipe.geometry import rotation_angle
     from softpipe.sources.intrinsics import read_intrinsics
-    from softpipe.stages.estimate import EstimateParams, _AlongsideOdometry, _odometry
+    from softpipe.stages.estimate import EstimateParams, _AlongsideOdometry, _bridge_settings
+    from softpipe.stages.workers import odometry
 
     trial = tiny_raw / "tiny"
     intr = read_intrinsics(trial / "intrinsics.yaml")
-    args = (trial / "tip.mp4", None, intr, 90, 30, EstimateParams())
+    args = (trial / "tip.mp4", None, intr, 90, 30, _bridge_settings(EstimateParams()))
     with _AlongsideOdometry(args) as job:
         done = job.result(wait_s=120.0)
     assert done is not None
     relative, info = done
-    here, here_info = _odometry(*args)
+    here, here_info = odometry(*args)
     assert info["alongside"] is True and info["odometry_s"] > 0
     assert info["pairs_measured"] == here_info["pairs_measured"] == 59
     assert np.isnan(relative[:31]).all() and np.isfinite(relative[31:]).all()

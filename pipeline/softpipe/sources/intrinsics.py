@@ -34,8 +34,8 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
+from softpipe.atomic import atomic_path
 from softpipe.errors import IntrinsicsError
-from softpipe.sources.tables import atomic_path
 
 __all__ = ["MODELS", "Intrinsics", "fit_to_video", "read_intrinsics", "write_intrinsics"]
 

@@ -12,13 +12,9 @@ target only when the block succeeds, so a failed stage never leaves a partial fi
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
-import os
-import shutil
-import tempfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +24,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from softpipe.atomic import atomic_path
 from softpipe.errors import TableError
 
 _ARROW_TYPES: dict[str, pa.DataType] = {
@@ -288,38 +285,6 @@ SNAPSHOTS = register(
 
 
 # --------------------------------------------------------------------------- atomic output
-
-
-@contextlib.contextmanager
-def atomic_path(target: Path | str, suffix: str = "") -> Iterator[Path]:
-    """Yield a temporary path next to ``target``; rename it over ``target`` on success.
-
-    Works for files and for directories (create the directory at the yielded path). On an
-    exception the temporary is removed and ``target`` is left as it was.
-    """
-    target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=suffix + ".tmp", dir=target.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    tmp.unlink()
-    try:
-        yield tmp
-        if not tmp.exists():
-            raise TableError(f"{target}: nothing was written to the temporary output {tmp}")
-        if target.is_dir() and not target.is_symlink():
-            old = target.with_name(f".{target.name}.old.{os.getpid()}")
-            target.rename(old)
-            tmp.rename(target)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, target)
-    except BaseException:
-        if tmp.is_dir():
-            shutil.rmtree(tmp, ignore_errors=True)
-        elif tmp.exists():
-            tmp.unlink()
-        raise
 
 
 def json_safe(obj: Any) -> Any:

@@ -39,8 +39,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from softpipe.atomic import atomic_path
 from softpipe.errors import ArgumentError, RosbagError, VideoError
-from softpipe.sources.tables import atomic_path
 
 __all__ = [
     "DROP_GAP_FACTOR",

@@ -27,9 +27,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -44,6 +42,7 @@ from softpipe.errors import ProjectionError, SlamError, TrialError
 from softpipe.geometry import pose7_or_nan
 from softpipe.sources import tables
 from softpipe.sources.tables import atomic_path, json_safe, write_json, write_table
+from softpipe.stages import workers
 
 FloatArray = NDArray[np.float64]
 POSE = ("tx", "ty", "tz", "qw", "qx", "qy", "qz")
@@ -198,38 +197,6 @@ def _backend_params(
     return group
 
 
-def _track_in_child(
-    backend: str,
-    video: str,
-    intrinsics: Any,
-    backend_params: dict[str, Any],
-    size: tuple[int, int] | None = None,
-) -> Any:
-    """Run one camera's SLAM; the body of the child process (module level so it pickles)."""
-    from softpipe.slam import get_backend
-
-    return get_backend(backend).run(_frames(Path(video), size), intrinsics, backend_params)
-
-
-def _send_result(conn: Any, work: Any) -> None:
-    """In a child process: run ``work()`` and send ``("ok", result)`` or ``("error", exception)``."""
-    try:
-        result: tuple[str, Any] = ("ok", work())
-    except BaseException as err:  # sent to the parent, which raises it there
-        result = ("error", err)
-    try:
-        conn.send(result)
-    except Exception as err:  # an exception that does not pickle: send its text
-        conn.send(("error", SlamError(f"{type(result[1]).__name__}: {result[1]} ({err})")))
-    finally:
-        conn.close()
-
-
-def _child_main(conn: Any, args: tuple[Any, ...]) -> None:
-    """Body of the SLAM child process: run one camera's backend, send back the track or the error."""
-    _send_result(conn, lambda: _track_in_child(*args))
-
-
 def _run_backend(
     backend: str,
     video: Path,
@@ -250,14 +217,12 @@ def _run_backend(
     """
     args = (backend, str(video), intrinsics, backend_params, size)
     if not isolate or backend == "replay":
-        return _track_in_child(*args)
-    import multiprocessing
-
-    ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no state shared with this one
+        return workers.track(*args)
+    ctx = workers.context()  # no state shared with this process (softpipe.stages.workers)
     failures: list[str] = []
     while True:
         receive, send = ctx.Pipe(duplex=False)
-        child = ctx.Process(target=child_main or _child_main, args=(send, args), daemon=True)
+        child = ctx.Process(target=child_main or workers.slam_child, args=(send, args), daemon=True)
         child.start()
         send.close()
         try:
@@ -377,12 +342,6 @@ def _proximal_q(
     return project(T, sub, lambda_R=lambda_R[:seg]).q
 
 
-def _frames(video: Path, size: tuple[int, int] | None = None) -> Iterator[tuple[int, np.ndarray]]:
-    from softpipe.sources.video import iter_frames
-
-    yield from iter_frames(video, gray=True, scale=size)
-
-
 def _slam_size(width: int, height: int, max_width: int) -> tuple[int, int] | None:
     """The (even) size SLAM runs at: the video's, or shrunk to ``max_width`` keeping the aspect."""
     if max_width <= 0 or width <= max_width:
@@ -419,55 +378,13 @@ def _bridged_quaternions(R: FloatArray, bridged: NDArray[np.bool_]) -> dict[str,
     return {f"bridged_{name}": q[:, j] for j, name in enumerate(("qw", "qx", "qy", "qz"))}
 
 
-def _odometry(
-    video: Path, size: tuple[int, int] | None, intr: Any, n: int, t0: int, params: EstimateParams
-) -> tuple[FloatArray, dict[str, Any]]:
-    """Rotation-only odometry over the trajectory: (N, 3, 3) ``R_{C_k C_{k-1}}`` (NaN up to t0)."""
-    import itertools
-
-    from softpipe.slam.rotation import fill_short_gaps, relative_rotations
-
-    images = (img for _, img in itertools.islice(_frames(video, size), t0, None))
-    rel = relative_rotations(
-        images,
-        intr.K,
-        intr.dist,
-        intr.model,
-        max_corners=params.bridge_max_corners,
-        min_inliers=params.bridge_min_inliers,
-        pair_model=params.bridge_pair_model,
-    )
-    if len(rel.R) != n - t0:
-        raise SlamError(f"{video}: decoded {len(rel.R) + t0} frames for rotation odometry, the index has {n}")
-    relative = np.full((n, 3, 3), np.nan)
-    filled_R, filled = fill_short_gaps(rel.R)
-    relative[t0 + 1 :] = filled_R[1:]
-    measured = rel.measured[1:]
-    info = {
-        "pairs": len(measured),
-        "pairs_measured": int(measured.sum()),
-        "pairs_filled": int(filled[1:].sum()),
-        "pairs_measured_from_prediction": int(rel.predicted[1:].sum()) if rel.predicted is not None else 0,
-        "pairs_essential": int(rel.essential[1:].sum()) if rel.essential is not None else 0,
-        "median_inliers": float(np.median(rel.inliers[1:][measured])) if measured.any() else 0.0,
-        "median_residual_rad": float(np.nanmedian(rel.residual_rad[1:])) if measured.any() else None,
+def _bridge_settings(params: EstimateParams) -> dict[str, Any]:
+    """The rotation odometry's settings (softpipe.stages.workers.odometry) from the stage's params."""
+    return {
+        "max_corners": params.bridge_max_corners,
+        "min_inliers": params.bridge_min_inliers,
+        "pair_model": params.bridge_pair_model,
     }
-    return relative, info
-
-
-def _odometry_child(conn: Any, args: tuple[Any, ...]) -> None:
-    """Body of the alongside odometry's child process: :func:`_odometry` at the lowest priority."""
-    with contextlib.suppress(OSError):
-        os.nice(19)  # only the CPU time SLAM leaves idle
-
-    def work() -> tuple[FloatArray, dict[str, Any]]:
-        t0 = time.perf_counter()
-        relative, info = _odometry(*args)
-        info["alongside"] = True
-        info["odometry_s"] = round(time.perf_counter() - t0, 3)
-        return relative, info
-
-    _send_result(conn, work)
 
 
 class _AlongsideOdometry:
@@ -481,11 +398,9 @@ class _AlongsideOdometry:
     """
 
     def __init__(self, args: tuple[Any, ...]) -> None:
-        import multiprocessing
-
-        ctx = multiprocessing.get_context("spawn")
+        ctx = workers.context()
         self._receive, send = ctx.Pipe(duplex=False)
-        self._child = ctx.Process(target=_odometry_child, args=(send, args), daemon=True)
+        self._child = ctx.Process(target=workers.odometry_child, args=(send, args), daemon=True)
         self._child.start()
         send.close()
         self._video = args[0]
@@ -694,7 +609,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         # the time SLAM is (paced SLAM leaves a core mostly idle); dropped when SLAM tracked all.
         reuse = not overrides and cam.name in track_cache
         vo_job = (
-            alongside.enter_context(_AlongsideOdometry((files.video, size, intr, len(fdf), t0, params)))
+            alongside.enter_context(
+                _AlongsideOdometry((files.video, size, intr, len(fdf), t0, _bridge_settings(params)))
+            )
             if params.bridge_lost
             and params.bridge_alongside
             and params.isolate_backend
@@ -834,7 +751,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             if done is not None:
                 relative, vo_info = done[0], dict(done[1])
             else:  # not started beside SLAM, or not done (a busy machine starves nice 19)
-                relative, vo_info = _odometry(files.video, size, intr, len(track), t0, params)
+                relative, vo_info = workers.odometry(
+                    files.video, size, intr, len(track), t0, _bridge_settings(params)
+                )
                 vo_info["alongside"] = False
             odometry_cache[cam.name] = (relative, dict(vo_info))  # the rotations do not depend on SLAM
             timings[f"bridge_{cam.name}_s"] = time.perf_counter() - t_vo

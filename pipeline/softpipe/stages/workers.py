@@ -1,0 +1,149 @@
+"""The work the estimate stage runs in child processes: one camera's SLAM, the rotation odometry.
+
+ORB-SLAM3 and COLMAP are native libraries that can end their process, so the estimate stage runs
+them in children (softpipe.stages.estimate, ``isolate_backend``). The children come from a fork
+server (:func:`context`): a fresh interpreter, started once per parent process, that has imported
+this module and what the work needs (numpy, OpenCV, PyAV, the backends) and forks a child for each
+job. A spawned interpreter would import all that again for every camera of every trial (0.4-0.7 s
+each on a 2-core machine), and it would start with a copy of nothing of the parent's state either.
+
+This module imports little itself (no pandas, pydantic or the estimate stage): whatever it
+imports, every child has paid for before its work starts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from softpipe.errors import SlamError
+
+#: Imported by the fork server before it forks its first child (see :func:`context`).
+PRELOAD = [
+    "__main__",  # multiprocessing's own default: the children then do not import the main script again
+    "softpipe.stages.workers",
+    "softpipe.slam.orbslam3",
+    "softpipe.slam.rotation",
+    "softpipe.sources.video",
+    "pyorbslam3",  # an optional extra: the server skips a module it cannot import
+]
+
+
+def context() -> Any:
+    """The multiprocessing context the estimate stage's children come from.
+
+    "forkserver" where the platform has it (Linux, macOS), with :data:`PRELOAD` imported by the
+    server; "spawn" elsewhere. Either way a child shares no state with the parent process.
+    """
+    if "forkserver" not in multiprocessing.get_all_start_methods() or sys.platform == "win32":
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(PRELOAD)  # no effect once the server runs (it already has them)
+    return ctx
+
+
+def frames(video: Path, size: tuple[int, int] | None = None) -> Iterator[tuple[int, NDArray[np.uint8]]]:
+    """The video's frames, gray, at ``size`` (None: as decoded)."""
+    from softpipe.sources.video import iter_frames
+
+    yield from iter_frames(video, gray=True, scale=size)
+
+
+def track(
+    backend: str,
+    video: str,
+    intrinsics: Any,
+    backend_params: dict[str, Any],
+    size: tuple[int, int] | None = None,
+) -> Any:
+    """One camera's SLAM run: the backend's CameraTrack."""
+    from softpipe.slam import get_backend
+
+    return get_backend(backend).run(frames(Path(video), size), intrinsics, backend_params)
+
+
+def send_result(conn: Any, work: Callable[[], Any]) -> None:
+    """In a child process: run ``work()`` and send ``("ok", result)`` or ``("error", exception)``."""
+    try:
+        result: tuple[str, Any] = ("ok", work())
+    except BaseException as err:  # sent to the parent, which raises it there
+        result = ("error", err)
+    try:
+        conn.send(result)
+    except Exception as err:  # an exception that does not pickle: send its text
+        conn.send(("error", SlamError(f"{type(result[1]).__name__}: {result[1]} ({err})")))
+    finally:
+        conn.close()
+
+
+def slam_child(conn: Any, args: tuple[Any, ...]) -> None:
+    """Body of a SLAM child process: :func:`track`, then the track or the error sent back."""
+    send_result(conn, lambda: track(*args))
+
+
+def odometry(
+    video: Path,
+    size: tuple[int, int] | None,
+    intr: Any,
+    n: int,
+    t0: int,
+    bridge: dict[str, Any],
+) -> tuple[NDArray[np.float64], dict[str, Any]]:
+    """Rotation-only odometry over the trajectory: (N, 3, 3) ``R_{C_k C_{k-1}}`` (NaN up to t0).
+
+    ``bridge``: ``max_corners``, ``min_inliers`` and ``pair_model`` of
+    :func:`softpipe.slam.rotation.relative_rotations` (the estimate stage's ``bridge_*`` params).
+    """
+    from softpipe.slam.rotation import fill_short_gaps, relative_rotations
+
+    images = (img for _, img in itertools.islice(frames(video, size), t0, None))
+    rel = relative_rotations(
+        images,
+        intr.K,
+        intr.dist,
+        intr.model,
+        max_corners=bridge["max_corners"],
+        min_inliers=bridge["min_inliers"],
+        pair_model=bridge["pair_model"],
+    )
+    if len(rel.R) != n - t0:
+        raise SlamError(f"{video}: decoded {len(rel.R) + t0} frames for rotation odometry, the index has {n}")
+    relative = np.full((n, 3, 3), np.nan)
+    filled_R, filled = fill_short_gaps(rel.R)
+    relative[t0 + 1 :] = filled_R[1:]
+    measured = rel.measured[1:]
+    info = {
+        "pairs": len(measured),
+        "pairs_measured": int(measured.sum()),
+        "pairs_filled": int(filled[1:].sum()),
+        "pairs_measured_from_prediction": int(rel.predicted[1:].sum()) if rel.predicted is not None else 0,
+        "pairs_essential": int(rel.essential[1:].sum()) if rel.essential is not None else 0,
+        "median_inliers": float(np.median(rel.inliers[1:][measured])) if measured.any() else 0.0,
+        "median_residual_rad": float(np.nanmedian(rel.residual_rad[1:])) if measured.any() else None,
+    }
+    return relative, info
+
+
+def odometry_child(conn: Any, args: tuple[Any, ...]) -> None:
+    """Body of the alongside odometry's child process: :func:`odometry` at the lowest priority."""
+    with contextlib.suppress(OSError):
+        os.nice(19)  # only the CPU time SLAM leaves idle
+
+    def work() -> tuple[NDArray[np.float64], dict[str, Any]]:
+        t0 = time.perf_counter()
+        relative, info = odometry(*args)
+        info["alongside"] = True
+        info["odometry_s"] = round(time.perf_counter() - t0, 3)
+        return relative, info
+
+    send_result(conn, work)

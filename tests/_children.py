@@ -1,0 +1,14 @@
+"""Child-process bodies for tests/test_estimate_isolation.py, in a module that imports nothing heavy
+(a child imports the module of the function it runs)."""
+
+from __future__ import annotations
+
+import os
+import sys
+from typing import Any
+
+
+def modules_child(conn: Any, args: tuple[Any, ...]) -> None:
+    """Send back this process's id, its parent's and the modules it has imported."""
+    conn.send(("ok", (os.getpid(), os.getppid(), sorted(sys.modules))))
+    conn.close()
