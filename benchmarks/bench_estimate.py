@@ -1,13 +1,16 @@
 """Throughput of the whole estimate stage (JSON on stdout): frames/s per backend and resolution.
 
     python benchmarks/bench_estimate.py [--backends orbslam3,colmap] [--variant stride=1,pace=none ...]
-        [--colmap-frames 40] [--keep DIR]
+        [--repeat N] [--colmap-frames 40] [--keep DIR]
 
 Clips: the paper-sim trial sim_traj2_L030_p0 (60 calibration + 120 trajectory frames, room scene)
 rendered at 640x480 (the preset) and at 960x540 (same 61.9 degree field of view), written as
 trial folders and ingested; then ``run_estimate`` is timed, which decodes the H.264 video, runs
 SLAM (in its child process, as in production), aligns to S0 and projects onto the PCC model.
 frames/s = frames in the video / wall time of run_estimate, decode and process start included.
+With ``--repeat N`` each variant is timed N times, interleaved, in one process (so from the second
+run on the fork server of softpipe.stages.workers is already up, as in a batch of trials); a row
+gives the median run, with every run's frames/s, tracked fraction and ORB-SLAM3 run count.
 
 ORB-SLAM3 is run with its defaults (every frame, fed as soon as its own threads are idle and at
 least 20 a second, ``estimate.orbslam3.pace: mapper``, see softpipe.slam.pacing) and with each
@@ -74,9 +77,23 @@ def _time_estimate(interim: Path, out: Path, values: dict[str, Any]) -> dict[str
         "frames_per_s": round(frames / wall, 1),
         "slam_s": {k: v for k, v in doc["timings_s"].items() if k.startswith("slam_")},
         "tracked_fraction": {c: round(v["tracked_fraction"], 3) for c, v in cams.items()},
+        "slam_runs": {
+            c: int(((v.get("backend_info") or {}).get("runs") or {}).get("count", 1)) for c, v in cams.items()
+        },
         "scale_source": {c: v["scale_source"] for c, v in cams.items()},
         "warnings": len(res.warnings),
     }
+
+
+def _summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One row from ``--repeat`` runs of a variant: the median run's figures, and every run's."""
+    order = sorted(range(len(runs)), key=lambda i: runs[i]["frames_per_s"])
+    row = dict(runs[order[len(order) // 2]])
+    row["repeats"] = len(runs)
+    row["frames_per_s_runs"] = [r["frames_per_s"] for r in runs]
+    row["tracked_fraction_runs"] = [r["tracked_fraction"] for r in runs]
+    row["slam_runs_runs"] = [r["slam_runs"] for r in runs]
+    return row
 
 
 def _variant(text: str) -> dict[str, float | str]:
@@ -105,6 +122,12 @@ def main(argv: list[str] | None = None) -> int:
         help="ORB-SLAM3 parameters to time beside the defaults, e.g. 'stride=2' or 'stride=2,pace=none' "
         "(repeatable; default: pace=rate, pace=none and stride=2)",
     )
+    ap.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="time each ORB-SLAM3 variant this many times, interleaved (rows give the median run)",
+    )
     ap.add_argument("--colmap-frames", type=int, default=40)
     ap.add_argument("--keep", type=Path, default=None, help="keep the clips and outputs in this folder")
     a = ap.parse_args(argv)
@@ -119,16 +142,20 @@ def main(argv: list[str] | None = None) -> int:
                 t0 = time.perf_counter()
                 interim = _prepare(work, w, h, None)
                 prep = round(time.perf_counter() - t0, 1)
-                for k, variant in enumerate(variants):
-                    values = {"backend": "orbslam3", "orbslam3": variant}
-                    out = work / "processed" / f"{interim.name}_{k}"
+                timed: list[list[dict[str, Any]]] = [[] for _ in variants]
+                for rep in range(max(1, a.repeat)):  # interleaved: the machine's load hits every variant
+                    for k, variant in enumerate(variants):
+                        values = {"backend": "orbslam3", "orbslam3": variant}
+                        out = work / "processed" / f"{interim.name}_{k}_{rep}"
+                        timed[k].append(_time_estimate(interim, out, values))
+                for variant, runs in zip(variants, timed, strict=True):
                     row = {
                         "backend": "orbslam3",
                         "size": size,
                         "orbslam3": variant or "defaults",
                         "prepare_s": prep,
                     }
-                    row |= _time_estimate(interim, out, values)
+                    row |= _summarise(runs)
                     row["target_frames_per_s"] = TARGETS.get(size)
                     row["meets_target"] = row["frames_per_s"] >= TARGETS.get(size, 0.0)
                     results.append(row)

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import threading
 import time
+from collections.abc import Iterator
 
 import pytest
 
@@ -49,6 +51,28 @@ class _Worker:
         self.go_event.set()
 
 
+@contextlib.contextmanager
+def _watched(busy_s: float) -> Iterator[tuple[_Worker, ThreadWatch]]:
+    """A :class:`_Worker` started under a :class:`ThreadWatch`, stopped afterwards."""
+    worker = _Worker(busy_s)
+    _, watch = ThreadWatch.started_by(worker.thread.start)
+    try:
+        yield worker, watch
+    finally:
+        worker.stop = True
+        worker.thread.join()
+
+
+def _fed_after_work(pacer: MapperPacer, worker: _Worker) -> float:
+    """Feed a first frame, set the worker going (a "keyframe"), time the wait for the next frame."""
+    pacer.before()  # the first frame is fed at once
+    pacer.after()
+    worker.go()
+    t0 = time.perf_counter()
+    pacer.before()
+    return time.perf_counter() - t0
+
+
 @linux
 def test_the_cpu_clock_of_a_thread_by_its_kernel_id_is_the_one_pthread_gives() -> None:
     box: dict[str, int] = {}
@@ -75,31 +99,19 @@ def test_the_cpu_clock_of_a_thread_by_its_kernel_id_is_the_one_pthread_gives() -
 
 @linux
 def test_started_by_watches_the_threads_started_meanwhile() -> None:
-    worker = _Worker(0.01)
-    _, watch = ThreadWatch.started_by(worker.thread.start)
-    try:
+    with _watched(0.01) as (worker, watch):
         assert watch.tids == [worker.thread.native_id]
         before = watch.cpu_ns()
         worker.go()
         assert worker.done.wait(2.0)
         assert watch.cpu_ns() - before >= 0.01e9
-    finally:
-        worker.stop = True
-        worker.thread.join()
 
 
 @linux
 def test_the_mapper_pacer_waits_while_the_threads_work_and_not_after() -> None:
-    worker = _Worker(0.15)
-    _, watch = ThreadWatch.started_by(worker.thread.start)
-    try:
+    with _watched(0.15) as (worker, watch):  # a "keyframe": 150 ms of work, picked up within 3 ms
         pacer = MapperPacer(watch, max_interval_s=2.0)
-        pacer.before()  # the first frame is fed at once
-        pacer.after()
-        worker.go()  # a "keyframe": 150 ms of work, picked up within 3 ms
-        t0 = time.perf_counter()
-        pacer.before()
-        waited = time.perf_counter() - t0
+        waited = _fed_after_work(pacer, worker)
         assert worker.done.is_set()  # fed only once the work was done
         assert 0.14 <= waited < 1.0
         pacer.after()
@@ -109,29 +121,16 @@ def test_the_mapper_pacer_waits_while_the_threads_work_and_not_after() -> None:
         info = pacer.info()
         assert info["frames"] == 3 and info["busy_frames"] == 1 and info["interval_frames"] == 0
         assert info["threads_cpu_s"] >= 0.14
-    finally:
-        worker.stop = True
-        worker.thread.join()
 
 
 @linux
 def test_the_mapper_pacer_feeds_no_later_than_its_interval() -> None:
-    worker = _Worker(1.0)
-    _, watch = ThreadWatch.started_by(worker.thread.start)
-    try:
+    with _watched(1.0) as (worker, watch):
         pacer = MapperPacer(watch, max_interval_s=0.1)
-        pacer.before()
-        pacer.after()
-        worker.go()
-        t0 = time.perf_counter()
-        pacer.before()
-        waited = time.perf_counter() - t0
+        waited = _fed_after_work(pacer, worker)
         assert not worker.done.is_set()  # still working, fed on the interval
         assert 0.08 <= waited < 0.5
         assert pacer.info()["interval_frames"] == 1
-    finally:
-        worker.stop = True
-        worker.thread.join()
 
 
 def test_the_rate_pacer_keeps_the_rate() -> None:
