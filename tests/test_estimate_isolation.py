@@ -93,3 +93,40 @@ def test_children_come_from_a_fork_server_with_the_work_imported_and_nothing_of_
         assert {"softpipe.stages.workers", "softpipe.slam.orbslam3", "softpipe.sources.video"} <= set(modules)
         assert "pandas" not in modules and "softpipe.stages.estimate" not in modules
     assert "softpipe.stages.workers" in PRELOAD
+
+
+def test_a_fork_server_that_cannot_start_gives_way_to_spawn(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No Unix socket for the fork server (a sandbox): the child is spawned instead, and works."""
+    import multiprocessing
+
+    from softpipe.stages import workers
+
+    class NoServer:
+        def __init__(self) -> None:
+            self._real = multiprocessing.get_context("spawn")
+
+        def get_start_method(self) -> str:
+            return "forkserver"
+
+        def Pipe(self, duplex: bool = True) -> Any:
+            return self._real.Pipe(duplex)
+
+        def Process(self, **kw: Any) -> Any:
+            child = self._real.Process(**kw)
+
+            def refuse() -> None:
+                raise OSError("AF_UNIX socket: permission denied")
+
+            child.start = refuse  # type: ignore[method-assign]
+            return child
+
+    monkeypatch.setattr(workers, "context", NoServer)
+    assert _run(answering_child) == {"backend": "orbslam3", "video": "tip.mp4"}
+
+    class NothingStarts(NoServer):
+        def get_start_method(self) -> str:
+            return "spawn"
+
+    monkeypatch.setattr(workers, "context", NothingStarts)
+    with pytest.raises(SlamError, match=r"could not start a child process \(spawn: AF_UNIX socket"):
+        _run(answering_child)

@@ -218,13 +218,10 @@ def _run_backend(
     args = (backend, str(video), intrinsics, backend_params, size)
     if not isolate or backend == "replay":
         return workers.track(*args)
-    ctx = workers.context()  # no state shared with this process (softpipe.stages.workers)
     failures: list[str] = []
     while True:
-        receive, send = ctx.Pipe(duplex=False)
-        child = ctx.Process(target=child_main or workers.slam_child, args=(send, args), daemon=True)
-        child.start()
-        send.close()
+        # no state shared with this process (softpipe.stages.workers)
+        child, receive = workers.start_child(child_main or workers.slam_child, args)
         try:
             if receive.poll(timeout_s):
                 kind, payload = receive.recv()
@@ -398,11 +395,7 @@ class _AlongsideOdometry:
     """
 
     def __init__(self, args: tuple[Any, ...]) -> None:
-        ctx = workers.context()
-        self._receive, send = ctx.Pipe(duplex=False)
-        self._child = ctx.Process(target=workers.odometry_child, args=(send, args), daemon=True)
-        self._child.start()
-        send.close()
+        self._child, self._receive = workers.start_child(workers.odometry_child, args)
         self._video = args[0]
 
     def result(self, wait_s: float = 1.0) -> tuple[FloatArray, dict[str, Any]] | None:

@@ -5,7 +5,8 @@ them in children (softpipe.stages.estimate, ``isolate_backend``). The children c
 server (:func:`context`): a fresh interpreter, started once per parent process, that has imported
 this module and what the work needs (numpy, OpenCV, PyAV, the backends) and forks a child for each
 job. A spawned interpreter would import all that again for every camera of every trial (0.4-0.7 s
-each on a 2-core machine), and it would start with a copy of nothing of the parent's state either.
+each on a 2-core machine), and it would start with a copy of nothing of the parent's state either;
+it is what :func:`start_child` falls back to where the fork server cannot start.
 
 This module imports little itself (no pandas, pydantic or the estimate stage): whatever it
 imports, every child has paid for before its work starts.
@@ -50,6 +51,31 @@ def context() -> Any:
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(PRELOAD)  # no effect once the server runs (it already has them)
     return ctx
+
+
+def start_child(target: Callable[[Any, tuple[Any, ...]], None], args: tuple[Any, ...]) -> tuple[Any, Any]:
+    """Start ``target(conn, args)`` in a child process; returns (the process, the receiving end).
+
+    From :func:`context`; where the fork server cannot be started (it needs a Unix socket in the
+    temporary folder), from a spawned interpreter instead.
+    """
+    contexts = [context()]
+    if contexts[0].get_start_method() != "spawn":
+        contexts.append(multiprocessing.get_context("spawn"))
+    failed: list[str] = []
+    for ctx in contexts:
+        receive, send = ctx.Pipe(duplex=False)
+        child = ctx.Process(target=target, args=(send, args), daemon=True)
+        try:
+            child.start()
+        except OSError as err:
+            receive.close()
+            send.close()
+            failed.append(f"{ctx.get_start_method()}: {err}")
+            continue
+        send.close()
+        return child, receive
+    raise SlamError(f"could not start a child process ({'; '.join(failed)})")
 
 
 def frames(video: Path, size: tuple[int, int] | None = None) -> Iterator[tuple[int, NDArray[np.uint8]]]:
