@@ -88,7 +88,8 @@ class ThreadWatch:
             except OSError:
                 continue
             # "pid (comm) S ...": the state follows the last ')' (comm may hold any character)
-            if stat[stat.rindex(b")") + 2 : stat.rindex(b")") + 3] == b"R":
+            at = stat.rindex(b")") + 2
+            if stat[at : at + 1] == b"R":
                 return True
         return False
 

@@ -523,12 +523,17 @@ def _segment_cost(res: Any, segment: int) -> float:
     return float(c.mean()) if c.size else math.nan
 
 
-def _scale_off(info: dict[str, Any]) -> float | None:
-    """How far (|log|) a camera's calibration scale is from its scene depth, or None when not measured."""
-    ratio = (info.get("scale_diagnostics") or {}).get("scale_to_depth")
+def _log_off(ratio: float | None) -> float | None:
+    """|log ratio| of a scale-to-depth ratio (None when there is none to take): the warning and the
+    scale retry act above ``log SCALE_DEPTH_WARN``, and the retry keeps the run with the smaller."""
     if ratio is None or not np.isfinite(ratio) or not ratio > 0:
         return None
     return abs(math.log(float(ratio)))
+
+
+def _scale_off(info: dict[str, Any]) -> float | None:
+    """:func:`_log_off` of a camera's calibration scale against its scene depth, None when not measured."""
+    return _log_off((info.get("scale_diagnostics") or {}).get("scale_to_depth"))
 
 
 def _retry_overrides(params: EstimateParams, info: dict[str, Any]) -> dict[str, Any]:
@@ -712,7 +717,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 # first scale through the move gives a scale near the scene depth the corner tracks
                 # of the move give (fx * baseline / displacement).
                 diag["scene_depth_m"], diag["scale_to_depth"] = float(depth), float(scale / depth)
-                if not 1 / SCALE_DEPTH_WARN <= scale / depth <= SCALE_DEPTH_WARN:
+                if (_log_off(scale / depth) or 0.0) > math.log(SCALE_DEPTH_WARN):
                     cam_w.append(
                         f"camera {cam.name}: the calibration move gives {scale:.3g} m per SLAM unit, "
                         f"{scale / depth:.2g} times the scene depth its image motion shows ({depth:.2g} m; "
@@ -859,7 +864,6 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     # the scene depth of its move by more than SCALE_DEPTH_WARN (scale_retry), is tracked once more
     # with another number of ORB features, and the retry is kept when it does better on what sent
     # it. No ground truth is read.
-    off_band = math.log(SCALE_DEPTH_WARN)
     for k, ci in enumerate(order if params.backend == "orbslam3" else []):
         name = spec.cameras[ci].name
         cost = _segment_cost(res, robot.cameras[ci].segment)
@@ -867,7 +871,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         reasons = []
         if params.kinematic_retry_cost > 0 and cost > params.kinematic_retry_cost:
             reasons.append("cost")
-        if params.scale_retry and off is not None and off > off_band:
+        if params.scale_retry and off is not None and off > math.log(SCALE_DEPTH_WARN):
             reasons.append("scale_to_depth")
         if not reasons:
             continue

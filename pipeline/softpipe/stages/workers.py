@@ -18,7 +18,6 @@ import contextlib
 import itertools
 import multiprocessing
 import os
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -46,7 +45,7 @@ def context() -> Any:
     "forkserver" where the platform has it (Linux, macOS), with :data:`PRELOAD` imported by the
     server; "spawn" elsewhere. Either way a child shares no state with the parent process.
     """
-    if "forkserver" not in multiprocessing.get_all_start_methods() or sys.platform == "win32":
+    if "forkserver" not in multiprocessing.get_all_start_methods():  # Windows has spawn only
         return multiprocessing.get_context("spawn")
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(PRELOAD)  # no effect once the server runs (it already has them)
