@@ -30,6 +30,7 @@ them) and ``timings_s`` (wall time of each stage, summed over the trials it ran)
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -52,7 +53,7 @@ from softpipe.stages.report import (
     run_report,
     summary_rows,
 )
-from softpipe.stages.simulate import run_simulate
+from softpipe.stages.simulate import add_map_videos, run_simulate
 
 BACKENDS = ("orbslam3", "colmap")
 TRACKED_OK = 0.95
@@ -281,6 +282,7 @@ def run_study(
     reuse_raw: Path | None = None,
     report: bool = True,
     estimate_overrides: dict[str, Any] | None = None,
+    map_frames: int = 0,
 ) -> dict[str, Any]:
     """Simulate the selected trials (missing ones only), run ingest/estimate/evaluate/report, summarise.
 
@@ -304,6 +306,8 @@ def run_study(
     params_path.write_text(yaml.safe_dump({"estimate": estimate}), encoding="utf-8")
     timings: dict[str, Any] = {}
 
+    if map_frames:
+        plans = [dataclasses.replace(p, map_frames=map_frames) for p in plans]
     todo = [p for p in plans if not (raw / p.name / "trial.yaml").is_file()]
     if reuse_raw is not None:
         for p in list(todo):
@@ -316,7 +320,19 @@ def run_study(
     if todo:
         _log(f"[simulate] {len(todo)} trial(s)")
         run_simulate(study, raw, seed=seed, jobs=jobs, plans=todo)
-    timings["simulate"] = {"trials": len(todo), "seconds": round(time.perf_counter() - t0, 2)}
+    mapped = 0
+    for p in plans if map_frames else []:
+        if not all((raw / p.name / f"{c.name}_map.mp4").is_file() for c in p.cameras):
+            # A reused trial folder without map videos: rendered here (trial.yaml is replaced, not
+            # written through the hard link).
+            _log(f"[simulate] {p.name}: map video")
+            add_map_videos(p, raw / p.name)
+            mapped += 1
+    timings["simulate"] = {
+        "trials": len(todo),
+        "map_videos_added": mapped,
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
 
     wanted = {p.name for p in plans}
     stages = (
@@ -469,6 +485,13 @@ def main(argv: list[str] | None = None) -> int:
         help="an estimate parameter for this study, e.g. orbslam3.pace=rate (repeatable)",
     )
     ap.add_argument("--reuse-raw", type=Path, default=None, help="another study folder's raw/ to link from")
+    ap.add_argument(
+        "--map-frames",
+        type=int,
+        default=0,
+        help="give every trial a scene-mapping video of this many frames per camera (rendered into "
+        "reused trial folders too); estimate feeds it to ORB-SLAM3 first (estimate.use_map_video)",
+    )
     ap.add_argument("--no-report", action="store_true", help="skip the report stage")
     ap.add_argument("--markdown", type=Path, default=None, help="also write the tables as Markdown here")
     ap.add_argument(
@@ -489,6 +512,7 @@ def main(argv: list[str] | None = None) -> int:
                 a.reuse_raw,
                 not a.no_report,
                 estimate_overrides=parse_sets(a.set),
+                map_frames=a.map_frames,
             )
         except SoftpipeError as err:  # bad arguments or a stage error outside the batch runner
             print(f"study.py: error: {err}", file=sys.stderr)

@@ -66,6 +66,41 @@ def test_hang_is_stopped_after_the_time_limit() -> None:
     assert time.monotonic() - start < 30
 
 
+def test_a_child_that_stops_beating_is_stopped_as_stalled() -> None:
+    from tests._children import stalling_child
+
+    start = time.monotonic()
+    with pytest.raises(SlamError, match=r"1 time\(s\): stalled: no frame tracked for 2 s after 3 frames"):
+        _run_backend(
+            "orbslam3",
+            Path("tip.mp4"),
+            None,
+            {},
+            isolate=True,
+            retries=0,
+            timeout_s=100.0,
+            child_main=stalling_child,
+            stall_s=2.0,
+        )
+    assert time.monotonic() - start < 20  # not the 100 s time limit
+
+
+def test_a_child_that_never_beats_is_not_stalled() -> None:
+    # COLMAP calls no heartbeat: only the time limit stops it.
+    with pytest.raises(SlamError, match=r"no result after 3 s"):
+        _run_backend(
+            "orbslam3",
+            Path("tip.mp4"),
+            None,
+            {},
+            isolate=True,
+            retries=0,
+            timeout_s=3.0,
+            child_main=hanging_child,
+            stall_s=1.0,
+        )
+
+
 def test_calibration_moves_that_cannot_set_the_scale_are_named() -> None:
     from softpipe.stages.estimate import _implausible_move
 

@@ -35,6 +35,7 @@ from softpipe.sources.trial import (
     SyncSpec,
     TrialSpec,
     dump_trial_yaml,
+    parse_trial_yaml,
 )
 from softpipe.sources.video import write_video
 from softpipe.stages.ingest import JSON_SCHEMAS, IngestParams, run_ingest
@@ -497,3 +498,22 @@ def test_real_motive_export_interpolated_at_frame_times(shared_data: Path, tmp_p
     est = transform_from_pose7(gt[["tx", "ty", "tz", "qw", "qx", "qy", "qz"]].to_numpy())
     np.testing.assert_allclose(est, np.array(expected), atol=1e-9)
     assert np.sum(np.abs(w - 0.5) < 1e-3) == 30  # half of the frames lie halfway between samples
+
+
+def test_map_video_is_indexed_and_one_of_another_size_is_refused(tmp_path: Path) -> None:
+    root = make_trial(tmp_path / "t")
+    frames = render(camera_body_pose(np.full(12, T_START_S)) @ T_B_C)
+    write_video(root / "tip_map.mp4", frames, np.arange(12) * 33_333_333, fps_nominal=30.0)
+    spec = parse_trial_yaml((root / "trial.yaml").read_text())
+    cams = [c.model_copy(update={"map_video": "tip_map.mp4"}) for c in spec.cameras]
+    (root / "trial.yaml").write_text(dump_trial_yaml(spec.model_copy(update={"cameras": cams})))
+    res = run_ingest(root, IngestParams(), tmp_path / "out")
+    doc = json.loads((res.out_dir / "ingest.json").read_text())
+    assert doc["cameras"]["tip"]["map_video"]["frames"] == 12
+    small = [np.ascontiguousarray(f[::2, ::2]) for f in frames]
+    write_video(root / "tip_map.mp4", small, np.arange(12) * 33_333_333, fps_nominal=30.0)
+    with pytest.raises(
+        TrialError, match=r"cameras\[0\]\.map_video: tip_map.mp4 is \d+x\d+; expected the trial video's"
+    ):
+        run_ingest(root, IngestParams(), tmp_path / "out2")
+    assert not (tmp_path / "out2").exists()

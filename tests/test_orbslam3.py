@@ -683,3 +683,37 @@ def test_an_export_that_hangs_is_forked_again_and_one_that_crashes_is_given_up(t
     out.unlink()
     assert O._survives(crashes, out, timeout_s=5.0, attempts=2) == 0
     assert not out.exists()  # no partial export left behind
+
+
+@pytest.mark.slow
+def test_a_map_video_is_fed_first_and_the_trial_is_tracked_in_its_map(tmp_path: Path) -> None:
+    """The map video's frames come before the trial's on ORB-SLAM3's clock, are not reported, and the
+    trial's frames are tracked in the map they built, refined by the export (matched on the trial's
+    clock) and accurate up to Sim(3)."""
+    from evo.core.geometry import umeyama_alignment
+
+    from softpipe.sim.motion import map_sweep
+    from softpipe.sources.video import write_video
+
+    intr = intrinsics(480, 360)
+    poses = bending_trajectory(n_calib=25, n_traj=75, A=0.05)
+    # A sweep from the trial's straight start: sideways 8 cm, then turning +-15 and +-10 degrees.
+    sweep = poses[25] @ map_sweep(160, span_m=0.08, lift_m=0.03, yaw_deg=15.0, pitch_deg=10.0, move_frames=40)
+    video = tmp_path / "map.mp4"
+    t_ns = np.rint(np.arange(len(sweep)) * 1e9 / 30).astype(np.int64)
+    write_video(video, (np.repeat(render(T, intr)[:, :, None], 3, axis=2) for T in sweep), t_ns, crf=12)
+    tr = get_backend("orbslam3").run(
+        sequence(poses, intr), intr, {"trajectory_start": 25, "map_video": str(video)}
+    )
+    info = tr.info["map_video"]
+    assert info["used"] and info["frames"] == 160 and info["tracked_fraction"] > 0.5, info
+    assert tr.frame.tolist() == list(range(100))  # the trial's frames only
+    assert tr.info["wide_start"]["reason"] == "off"
+    ok = tr.state == "ok"
+    assert np.mean(ok[25:]) >= 0.8, "".join(s[0] for s in tr.state)
+    assert tr.info["refine"]["used"], tr.info["refine"]  # export times matched on the trial's clock
+    est, ref = tr.T_slam_C[ok, :3, 3], poses[ok, :3, 3]
+    R, t, s = umeyama_alignment(est.T, ref.T, with_scale=True)
+    rmse = float(np.sqrt(np.mean(np.sum((ref - (s * est @ R.T + t)) ** 2, axis=1))))
+    path = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
+    assert rmse < 0.10 * path, (rmse, path)

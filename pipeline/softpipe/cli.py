@@ -195,15 +195,28 @@ def simulate(
     out: Annotated[Path, typer.Option("--out", help="Folder that receives one trial folder per trial.")],
     jobs: Annotated[int, typer.Option("--jobs", min=1, help="Trials rendered in parallel.")] = 1,
     seed: Annotated[int, typer.Option("--seed", help="Random seed of the study.")] = 0,
+    map_frames: Annotated[
+        int,
+        typer.Option(
+            "--map-frames",
+            min=0,
+            help="Also render a scene-mapping video of this many frames per camera (trial.yaml "
+            "map_video; 0: none).",
+        ),
+    ] = 0,
 ) -> None:
     """Write synthetic trials in the lab's raw format (video, Motive CSV, trial.yaml) plus truth.
 
     Example: softpipe simulate --study demo --out datasets/raw
     """
+    import dataclasses
+
     from softpipe.sim.presets import study_plans
     from softpipe.stages.simulate import run_simulate
 
     plans = study_plans(study, seed)  # an unknown study fails here, before anything is shown or written
+    if map_frames:
+        plans = [dataclasses.replace(p, map_frames=map_frames) for p in plans]
     try:
         from tqdm import tqdm
     except ImportError:  # the progress bar is a convenience; run without it

@@ -215,3 +215,42 @@ def start_poses(
         R = Rotation.from_euler("xyz", ang).as_matrix() @ nominal_T_E_S0[:3, :3]
         out[i] = transform_from_rt(R, p)
     return out
+
+
+def map_sweep(
+    n_frames: int,
+    span_m: float = 0.25,
+    lift_m: float = 0.12,
+    yaw_deg: float = 55.0,
+    pitch_deg: float = 40.0,
+    move_frames: int = 40,
+) -> NDArray[np.float64]:
+    """Camera poses of a scene-mapping video, relative to its first pose: (n_frames, 4, 4) T_C0_C.
+
+    What a user records before the trials to give monocular SLAM a map of the scene: first a
+    sideways move of ``span_m`` along the camera's x axis (``move_frames`` frames; SLAM initialises
+    on it), then one Lissajous sweep in which the camera keeps moving sideways (x, ``span_m``) and
+    up and down (y, ``lift_m``, twice as fast) while it turns left and right (``yaw_deg``) and up and
+    down (``pitch_deg``, twice as fast): every direction the view turns to is seen from places
+    ``span_m`` apart, which gives the parallax to triangulate it. Smooth at the join (the sweep
+    starts where the move ends, facing ahead).
+    """
+    if n_frames < move_frames + 10 or move_frames < 2:
+        raise SimulationError(
+            f"map_sweep: n_frames={n_frames}, move_frames={move_frames}; expected move_frames >= 2 and "
+            "n_frames >= move_frames + 10"
+        )
+    poses = np.empty((n_frames, 4, 4))
+    for k in range(move_frames):
+        # Smoothstep: the camera starts and ends the move at rest.
+        u = k / (move_frames - 1)
+        poses[k] = transform_from_rt(np.eye(3), [span_m * u * u * (3.0 - 2.0 * u), 0.0, 0.0])
+    n = n_frames - move_frames
+    for k in range(n):
+        s = (k + 1) / n
+        R = Rotation.from_euler(
+            "yx", [yaw_deg * math.sin(2 * math.pi * s), pitch_deg * math.sin(4 * math.pi * s)], degrees=True
+        ).as_matrix()
+        t = [span_m * math.cos(2 * math.pi * s), -lift_m * math.sin(4 * math.pi * s), 0.0]
+        poses[move_frames + k] = transform_from_rt(R, t)
+    return poses

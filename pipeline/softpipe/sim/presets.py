@@ -90,6 +90,9 @@ class TrialPlan:
     write_bag: bool = False
     crf: int = 20
     tags: tuple[tuple[str, str | int | float], ...] = ()
+    # Frames of a scene-mapping video per camera (0: none), from the camera's straight pose at the
+    # trajectory start (softpipe.sim.motion.map_sweep); trial.yaml names it as the camera's map_video.
+    map_frames: int = 0
 
     def __post_init__(self) -> None:
         if self.deformation not in MODELS:

@@ -9,7 +9,7 @@ of :mod:`softpipe.slam.align`, not of the backends.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -213,6 +213,22 @@ def to_gray(name: str, frame: int, image: np.ndarray, width: int, height: int) -
     if img.ndim == 3:
         img = img[:, :, 0] if img.shape[2] == 1 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     return np.ascontiguousarray(img)
+
+
+_heartbeat: Callable[[], None] | None = None
+
+
+def set_heartbeat(beat: Callable[[], None] | None) -> None:
+    """Have :func:`heartbeat` call ``beat`` (None: nothing); set in a SLAM child process."""
+    global _heartbeat
+    _heartbeat = beat
+
+
+def heartbeat() -> None:
+    """Called by a backend after each frame it tracked, so that a watcher can tell a run that still
+    moves from one stuck in native code (softpipe.stages.estimate stops a stalled child)."""
+    if _heartbeat is not None:
+        _heartbeat()
 
 
 def empty_poses(n: int) -> NDArray[np.float64]:

@@ -70,6 +70,7 @@ from softpipe.slam.base import (
     distortion_model,
     empty_poses,
     fill_skipped,
+    heartbeat,
     strided,
     to_gray,
 )
@@ -119,6 +120,9 @@ DEFAULTS: dict[str, Any] = {
     "init_near_m": 1.0,
     # the calibration move's length, m (filled in by the estimate stage from trial.yaml)
     "calibration_baseline_m": None,
+    # A video of the scene by the same camera (trial.yaml ``map_video``, filled in by the estimate
+    # stage): fed before the frames, so that they are tracked in the map it built. See _MapPhase.
+    "map_video": None,
 }
 
 #: Retry j (1-based) extracts ``n_features * RETRY_FEATURE_FACTORS[j - 1]`` ORB features (then the
@@ -262,6 +266,8 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
         raise ArgumentError(
             f"estimate.orbslam3.init_near_m: found {p['init_near_m']}; expected a distance > 0 (m)"
         )
+    if p["map_video"] is not None and not Path(str(p["map_video"])).is_file():
+        raise ArgumentError(f"estimate.orbslam3.map_video: file {str(p['map_video'])!r} not found")
     base = p["calibration_baseline_m"]
     if base is not None and not float(base) > 0.0:
         raise ArgumentError(
@@ -608,6 +614,54 @@ class _WideStart:
         yield from it
 
 
+#: Frame periods left between the map video's last frame and the trial's first on ORB-SLAM3's clock.
+_MAP_GAP_FRAMES = 1
+
+
+def _feed_map_video(
+    slam: Any, pacer: Any, reader: Any, path: Path, width: int, height: int, fps: float
+) -> tuple[int, dict[str, Any], list[dict[str, Any]]]:
+    """Feed a map video's frames to ``slam`` before the trial's; (segment, info, Atlas events).
+
+    Monocular SLAM maps what it sees with parallax: a tip camera that mostly turns (a short robot
+    bending in front of walls metres away) soon looks at what its map does not hold, and can
+    triangulate nothing new there. A video of the same scene recorded with the camera moved
+    sideways as well as turned gives ORB-SLAM3 that map first; the trial's first frame then
+    relocalises in it (ORB-SLAM3 relocalises a lost tracker by bag of words in the active map) and
+    the trial is tracked in the map it built. The frames are stamped ``j / fps`` from 0 and the
+    trial's after them; paced like the trial's. Every map segment the video opens counts, so the
+    trial's frames belong to the segment that is active when the video ends.
+    """
+    from softpipe.sources.video import iter_frames
+
+    seg, n, ok = 0, 0, 0
+    states: list[str] = []
+    events: list[dict[str, Any]] = []
+    for j, img in iter_frames(path, gray=True, scale=(width, height)):
+        gray = to_gray(NAME, j, img, width, height)
+        pacer.before()
+        res = slam.track_monocular(gray, j / fps)
+        pacer.after()
+        heartbeat()
+        seg, new = map_events(reader.read(), -1, seg, started=n > 0)
+        events.extend(dict(e, map_video_frame=j) for e in new)
+        state = _STATE.get(res.state.name, "lost")
+        states.append(state)
+        n += 1
+        ok += state == "ok"
+    if n == 0:
+        raise SlamError(f"{path}: the map video has no frames")
+    info = {
+        "used": True,
+        "video": str(path),
+        "frames": n,
+        "tracked_fraction": ok / n,
+        "last_state": states[-1],
+        "map_segments": seg + 1,
+    }
+    return seg, info, events
+
+
 class OrbSlam3Backend:
     """Monocular ORB-SLAM3. ``run`` returns a :class:`CameraTrack` (see the module docstring)."""
 
@@ -634,7 +688,10 @@ class OrbSlam3Backend:
             for i, img in strided(frames, stride, int(p["trajectory_start"]), every)
         )
         start = int(p["trajectory_start"])
-        min_px = float(K[0, 0]) * math.tan(math.radians(float(p["init_parallax_deg"])))
+        # With a map video ORB-SLAM3 initialises on it: the trial's frames need no wide start.
+        min_px = (
+            0.0 if p["map_video"] else float(K[0, 0]) * math.tan(math.radians(float(p["init_parallax_deg"])))
+        )
         wide = _WideStart(
             source,
             min_px,
@@ -780,7 +837,17 @@ class OrbSlam3Backend:
                 stopped = False
                 pacing: dict[str, Any] = {}
                 pacer = make_pacer(str(p["pace"]), float(p["pace_fps"]), threads)
+                t_off = 0.0  # timestamp of frame 0: after the map video's frames
+                mapped: dict[str, Any] = {}
                 try:
+                    if p["map_video"]:
+                        t0 = time.perf_counter()
+                        seg, mapped, map_log = _feed_map_video(
+                            slam, pacer, reader, Path(str(p["map_video"])), width, height, fps
+                        )
+                        events.extend(map_log)
+                        t_off = (mapped["frames"] + _MAP_GAP_FRAMES) / fps
+                        timings["map_s"] = time.perf_counter() - t0
                     t0 = time.perf_counter()
                     for i, gray in frames:
                         if most_misses is not None and misses > most_misses:
@@ -791,9 +858,10 @@ class OrbSlam3Backend:
                                 f"{NAME}: frame {i} after frame {idx[-1]}; expected increasing frames"
                             )
                         pacer.before()
-                        res = slam.track_monocular(gray, i / fps)
+                        res = slam.track_monocular(gray, i / fps + t_off)
                         pacer.after()
-                        seg, new_events = map_events(reader.read(), i, seg, started=bool(states))
+                        heartbeat()
+                        seg, new_events = map_events(reader.read(), i, seg, started=bool(states or mapped))
                         events.extend(new_events)
                         state = _STATE.get(res.state.name, "lost")
                         idx.append(i)
@@ -835,6 +903,8 @@ class OrbSlam3Backend:
                 log_tail = (text + reader.read())[-4000:]
             t_exp, T_exp = _read_euroc(export)
             t_kf, T_kf = _read_euroc(kf_export)
+            # On the frames' clock (the map video's frames come before frame 0: negative times).
+            t_exp, t_kf = t_exp - t_off, t_kf - t_off
         return self._assemble(
             np.asarray(idx, np.int64),
             states,
@@ -853,6 +923,7 @@ class OrbSlam3Backend:
             T_kf=T_kf,
             stopped=stopped,
             pacing=pacing,
+            mapped=mapped,
         )
 
     def _assemble(
@@ -874,6 +945,7 @@ class OrbSlam3Backend:
         T_kf: NDArray[np.float64] | None = None,
         stopped: bool = False,
         pacing: dict[str, Any] | None = None,
+        mapped: dict[str, Any] | None = None,
     ) -> CameraTrack:
         n = len(frame)
         fps = float(p["fps"])
@@ -961,6 +1033,7 @@ class OrbSlam3Backend:
             "log_tail": log_tail,
             "stopped_early": stopped,  # a retry stopped once it could no longer beat the best run
             "pace": pacing or {},
+            "map_video": mapped or {"used": False},
         }
         return CameraTrack(
             NAME, frame, T, state, np.asarray(points, np.int64), map_id, map_points, keyframe, info

@@ -129,6 +129,12 @@ class CameraSpec(_Model):
     )
     intrinsics: Name = Field(description="intrinsics file (OpenCV or ROS camera_info YAML)")
     calibration: CalibrationSpec | None = None
+    map_video: Name | None = Field(
+        None,
+        description="optional video of the scene by this camera, recorded before the trial while "
+        "moved sideways as well as turned: ORB-SLAM3 maps the scene from it first and tracks the "
+        "trial in that map (same resolution as the trial video)",
+    )
 
 
 class BaseSpec(_Model):
@@ -285,6 +291,7 @@ class CameraFiles:
     video: Path
     timestamps: Path | None
     intrinsics: Path
+    map_video: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -339,6 +346,7 @@ def load_trial(trial_dir: Path | str) -> Trial:
                 video=resolve(f"cameras[{i}].video", cam.video),
                 timestamps=resolve(f"cameras[{i}].timestamps", cam.timestamps) if cam.timestamps else None,
                 intrinsics=resolve(f"cameras[{i}].intrinsics", cam.intrinsics),
+                map_video=resolve(f"cameras[{i}].map_video", cam.map_video) if cam.map_video else None,
             )
         )
     # A ROS2 bag is a folder.

@@ -83,6 +83,11 @@ class EstimateParams(BaseModel):
         description="motion-model poses (ORB-SLAM3 RECENTLY_LOST) kept for at most this many frames "
         "after tracking was lost; later ones are treated as untracked",
     )
+    use_map_video: bool = Field(
+        True,
+        description="orbslam3: feed a camera's map_video (trial.yaml) before its trial video, so that the "
+        "trial is tracked in the map built from it (false: the trial video alone)",
+    )
     slam_max_width: int = Field(
         960, ge=0, description="videos wider than this are shrunk for SLAM (0: never); intrinsics follow"
     )
@@ -91,6 +96,12 @@ class EstimateParams(BaseModel):
         True, description="run each camera's SLAM in a child process so a native crash fails only that trial"
     )
     crash_retries: int = Field(1, ge=0, le=5, description="new attempts after a backend crash or time-out")
+    slam_stall_s: float = Field(
+        60.0,
+        ge=0,
+        description="a camera's SLAM child that tracked frames and then tracks none for this long is "
+        "stopped as hung (0: never)",
+    )
     slam_timeout_s: float = Field(
         0.0,
         ge=0,
@@ -168,6 +179,7 @@ def _backend_params(
     t0_frame: int,
     fps: float,
     baseline_m: float | None = None,
+    map_video: Path | None = None,
 ) -> dict[str, Any]:
     """The backend's parameter group, completed with what the trial knows.
 
@@ -194,6 +206,8 @@ def _backend_params(
     if params.backend == "orbslam3":
         group.setdefault("fps", float(fps))
         group.setdefault("calibration_baseline_m", baseline_m)
+        if params.use_map_video and map_video is not None:
+            group.setdefault("map_video", str(map_video))
     return group
 
 
@@ -207,29 +221,35 @@ def _run_backend(
     size: tuple[int, int] | None = None,
     timeout_s: float | None = None,
     child_main: Any = None,
+    stall_s: float = 0.0,
 ) -> Any:
     """One camera's CameraTrack from ``backend``.
 
     ORB-SLAM3 and COLMAP are native libraries that can abort the whole process (a segmentation
     fault in ORB-SLAM3's trajectory export has been seen) or hang, so by default each camera runs
-    in a child process: a crash, or a run longer than ``timeout_s``, becomes a SlamError for this
-    trial (after ``retries`` new attempts) instead of stopping the pipeline and every other trial.
+    in a child process: a crash, a run longer than ``timeout_s``, or one that has tracked frames and
+    then tracks none for ``stall_s`` (> 0; ORB-SLAM3's relocalisation can loop forever inside one
+    frame), becomes a SlamError for this trial (after ``retries`` new attempts) instead of stopping
+    the pipeline and every other trial.
     """
-    args = (backend, str(video), intrinsics, backend_params, size)
     if not isolate or backend == "replay":
-        return workers.track(*args)
+        return workers.track(backend, str(video), intrinsics, backend_params, size)
     failures: list[str] = []
     while True:
+        # The frame count the child's heartbeat raises (softpipe.slam.base.heartbeat).
+        beats = workers.counter()
+        args = (backend, str(video), intrinsics, backend_params, size, beats)
         # no state shared with this process (softpipe.stages.workers)
         child, receive = workers.start_child(child_main or workers.slam_child, args)
         try:
-            if receive.poll(timeout_s):
+            outcome = _wait_for_child(receive, beats, timeout_s, stall_s)
+            if outcome is None:
                 kind, payload = receive.recv()
                 child.join()
                 if kind == "error":
                     raise payload
                 return payload
-            failures.append(f"no result after {timeout_s:.0f} s")
+            failures.append(outcome)
         except EOFError:  # the child ended without sending: the native library killed it
             child.join(10.0)  # the pipe closes before the process is reaped: wait for its exit code
             failures.append(f"crashed (exit code {child.exitcode})")
@@ -243,6 +263,25 @@ def _run_backend(
                 f"backend {backend!r} failed on {video.name} {len(failures)} time(s): {'; '.join(failures)}; "
                 "rerun the trial, or try another backend"
             )
+
+
+def _wait_for_child(receive: Any, beats: Any, timeout_s: float | None, stall_s: float) -> str | None:
+    """Wait for a SLAM child's answer on ``receive``: None once it is there (or the pipe closed),
+    else why it was given up (``timeout_s`` passed, or no heartbeat for ``stall_s`` after the first)."""
+    start = time.monotonic()
+    last, since = 0, start
+    while True:
+        now = time.monotonic()
+        left = None if timeout_s is None else timeout_s - (now - start)
+        if left is not None and left <= 0:
+            return f"no result after {timeout_s:.0f} s"
+        if receive.poll(1.0 if left is None else min(1.0, left)):
+            return None
+        now, count = time.monotonic(), int(beats.value)
+        if count != last:
+            last, since = count, now
+        elif stall_s > 0 and count > 0 and now - since > stall_s:
+            return f"stalled: no frame tracked for {stall_s:.0f} s after {count} frames (a native hang)"
 
 
 #: A calibration scale more than this factor from the scene depth of the move is warned about. On
@@ -586,6 +625,19 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         if fdf.empty:
             raise TrialError(f"{interim_dir / 'frames.parquet'}: no frames for camera {cam.name!r}")
         vindex = index_video(files.video, files.timestamps)
+        if files.map_video is not None and params.use_map_video:
+            if params.backend != "orbslam3":
+                cam_w.append(
+                    f"camera {cam.name}: map_video {files.map_video.name} not used: only the orbslam3 "
+                    f"backend builds its map from it (backend {params.backend!r})"
+                )
+            else:
+                mindex = index_video(files.map_video)
+                if (mindex.width, mindex.height) != (vindex.width, vindex.height):
+                    raise TrialError(
+                        f"{files.map_video}: map video is {mindex.width}x{mindex.height}; expected the "
+                        f"trial video's {vindex.width}x{vindex.height} (same camera, same mode)"
+                    )
         intr, note = fit_to_video(read_intrinsics(files.intrinsics), vindex.width, vindex.height)
         if note:
             cam_w.append(f"camera {cam.name}: {note}")
@@ -633,6 +685,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                         t0,
                         _fps(vindex),
                         None if cam.calibration is None else cam.calibration.baseline_m,
+                        files.map_video,
                     ),
                     **overrides,
                 },
@@ -640,6 +693,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 retries=params.crash_retries,
                 size=size,
                 timeout_s=_slam_timeout(params, len(fdf)),
+                stall_s=params.slam_stall_s,
             )
         )
         if not overrides:

@@ -334,6 +334,7 @@ def run_ingest(trial_dir: Path | str, params: IngestParams | None, out_dir: Path
     warnings: list[str] = []
 
     cams: list[_Camera] = []
+    map_docs: dict[str, dict[str, Any]] = {}
     for i, cspec in enumerate(spec.cameras):
         files = trial.files(cspec.name)
         index = index_video(files.video, files.timestamps)
@@ -346,6 +347,20 @@ def run_ingest(trial_dir: Path | str, params: IngestParams | None, out_dir: Path
                 f"than the video's {index.n_frames} frames (the trajectory starts after the calibration move)"
             )
         cams.append(_Camera(cspec.name, index, np.asarray(intr.K), np.asarray(intr.dist), note, t0))
+        if files.map_video is not None:
+            # Checked here so that a map video estimate cannot use fails the trial before SLAM runs.
+            mindex = index_video(files.map_video)
+            if (mindex.width, mindex.height) != (index.width, index.height):
+                raise TrialError(
+                    f"{trial.yaml_path}: cameras[{i}].map_video: {files.map_video.name} is "
+                    f"{mindex.width}x{mindex.height}; expected the trial video's "
+                    f"{index.width}x{index.height} (the same camera in the same mode)"
+                )
+            map_docs[cspec.name] = {
+                "file": str(files.map_video),
+                "frames": mindex.n_frames,
+                "duration_s": mindex.duration_s,
+            }
 
     data = _read_mocap(trial)
     warnings.extend(f"mocap: {w}" for w in data.warnings)
@@ -459,6 +474,7 @@ def run_ingest(trial_dir: Path | str, params: IngestParams | None, out_dir: Path
             "groundtruth_valid_frames": n_ok,
             "intrinsics_note": cam.note,
             "rigid_body": spec.body_of(cam.name).rigid_body,
+            "map_video": map_docs.get(cam.name),
         }
 
     mocap_df = mocap_table(data)

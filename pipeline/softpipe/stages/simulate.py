@@ -235,6 +235,65 @@ def _name_bag_file(bag: Path) -> None:
         con.close()
 
 
+def _write_map_video(plan: TrialPlan, scene: Scene, T_E_C0: FloatArray, path: Path, seed: int) -> None:
+    """Render a scene-mapping video (``plan.map_frames`` frames of map_sweep from T_E_C0) to ``path``."""
+    from softpipe.sim.motion import map_sweep
+    from softpipe.sources.video import write_video
+
+    T_E_C = T_E_C0 @ map_sweep(plan.map_frames)
+    _check_geometry(plan, scene, T_E_C)
+    renderer = Renderer(plan.camera, scene, plan.render, seed=seed)
+
+    def frames() -> Iterator[NDArray[np.uint8]]:
+        for k in range(len(T_E_C)):
+            rgb = renderer.render(T_E_C[k], k, T_E_C[k - 1] if k else None)
+            yield np.ascontiguousarray(rgb[:, :, ::-1])  # the writer takes BGR
+
+    t_ns = np.rint(np.arange(len(T_E_C)) * (1e9 / plan.motion.fps)).astype(np.int64)
+    write_video(path, frames(), t_ns, fps_nominal=plan.motion.fps, crf=plan.crf)
+
+
+def _map_seed(plan: TrialPlan, camera: str) -> int:
+    # Its own stream: adding a map video changes nothing else the trial draws.
+    return int(np.random.default_rng([plan.seed, *f"{plan.name}/{camera}/map".encode()]).integers(2**31))
+
+
+def _straight_poses(plan: TrialPlan) -> FloatArray:
+    """T_E_C of every camera at the trajectory start (the straight robot after the calibration move)."""
+    tau0 = np.array([plan.motion.calib_frames / plan.motion.fps])
+    _, _, T_S0_C = _poses(plan, _robot(plan), tau0)
+    return np.asarray(plan.T_E_S0 @ T_S0_C[0])
+
+
+def add_map_videos(plan: TrialPlan, trial_dir: Path | str) -> list[Path]:
+    """Give an existing trial folder of ``plan`` its map videos (``plan.map_frames`` > 0).
+
+    Renders ``<camera>_map.mp4`` for each camera that has none and names it in trial.yaml
+    (rewritten by rename, so a trial folder hard-linked from another keeps that one's file).
+    Returns the videos written.
+    """
+    from softpipe.sources.trial import TrialSpec, dump_trial_yaml, load_trial
+
+    if plan.map_frames <= 0:
+        raise SimulationError(f"trial {plan.name}: map_frames={plan.map_frames}; expected > 0")
+    root = Path(trial_dir)
+    spec = load_trial(root).spec
+    scene = _scene(plan.scene, plan.scene_seed)
+    T0 = _straight_poses(plan)
+    written = []
+    for ci, cam in enumerate(plan.cameras):
+        path = root / f"{cam.name}_map.mp4"
+        if not path.is_file():
+            _write_map_video(plan, scene, T0[ci], path, _map_seed(plan, cam.name))  # written atomically
+            written.append(path)
+    doc = spec.model_dump(mode="json", exclude_none=True)
+    for c in doc["cameras"]:
+        c["map_video"] = f"{c['name']}_map.mp4"
+    with atomic_path(root / "trial.yaml") as tmp:
+        tmp.write_text(dump_trial_yaml(TrialSpec.model_validate(doc)), encoding="utf-8")
+    return written
+
+
 def write_trial(plan: TrialPlan, out_dir: Path | str) -> Path:
     """Write one trial folder ``out_dir / plan.name`` (atomically); returns its path."""
     from softpipe.sources.intrinsics import Intrinsics, write_intrinsics
@@ -274,6 +333,9 @@ def write_trial(plan: TrialPlan, out_dir: Path | str) -> Path:
                 tmp / f"{cam.name}.mp4", frames(), tl.t_camera_ns, fps_nominal=plan.motion.fps, crf=plan.crf
             )
             write_timestamps_file(tmp / f"{cam.name}_pts.txt", tl.t_camera_ns)
+            if plan.map_frames > 0:
+                T0 = _straight_poses(plan)
+                _write_map_video(plan, scene, T0[ci], tmp / f"{cam.name}_map.mp4", _map_seed(plan, cam.name))
         c = plan.camera
         write_intrinsics(
             tmp / "intrinsics.yaml",
@@ -329,6 +391,7 @@ def write_trial(plan: TrialPlan, out_dir: Path | str) -> Path:
                     "video": f"{cam.name}.mp4",
                     "timestamps": f"{cam.name}_pts.txt",
                     "intrinsics": "intrinsics.yaml",
+                    **({"map_video": f"{cam.name}_map.mp4"} if plan.map_frames > 0 else {}),
                     **(
                         {
                             "calibration": {

@@ -18,6 +18,7 @@ import contextlib
 import itertools
 import multiprocessing
 import os
+import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -50,6 +51,11 @@ def context() -> Any:
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(PRELOAD)  # no effect once the server runs (it already has them)
     return ctx
+
+
+def counter() -> Any:
+    """A shared int64 (``.value``) to hand a child at its start: the SLAM heartbeat's frame count."""
+    return multiprocessing.Value("q", 0, lock=False)
 
 
 def start_child(target: Callable[[Any, tuple[Any, ...]], None], args: tuple[Any, ...]) -> tuple[Any, Any]:
@@ -90,11 +96,24 @@ def track(
     intrinsics: Any,
     backend_params: dict[str, Any],
     size: tuple[int, int] | None = None,
+    beats: Any = None,
 ) -> Any:
-    """One camera's SLAM run: the backend's CameraTrack."""
-    from softpipe.slam import get_backend
+    """One camera's SLAM run: the backend's CameraTrack.
 
-    return get_backend(backend).run(frames(Path(video), size), intrinsics, backend_params)
+    ``beats``: a shared counter (``multiprocessing.Value``) the run adds 1 to for each frame tracked
+    (softpipe.slam.base.heartbeat), for the parent to see that it still moves; None: not counted.
+    """
+    from softpipe.slam import get_backend
+    from softpipe.slam.base import set_heartbeat
+
+    def beat() -> None:
+        beats.value += 1
+
+    set_heartbeat(beat if beats is not None else None)
+    try:
+        return get_backend(backend).run(frames(Path(video), size), intrinsics, backend_params)
+    finally:
+        set_heartbeat(None)
 
 
 def send_result(conn: Any, work: Callable[[], Any]) -> None:
@@ -112,7 +131,15 @@ def send_result(conn: Any, work: Callable[[], Any]) -> None:
 
 
 def slam_child(conn: Any, args: tuple[Any, ...]) -> None:
-    """Body of a SLAM child process: :func:`track`, then the track or the error sent back."""
+    """Body of a SLAM child process: :func:`track`, then the track or the error sent back.
+
+    The child's standard output goes to its standard error: ORB-SLAM3's threads print (``*Loop
+    detected``, from loop closing) also after the backend has put back the stdout it redirects
+    while tracking, and the parent's stdout may be a JSON document (benchmarks/study.py).
+    """
+    with contextlib.suppress(OSError):
+        sys.stdout.flush()
+        os.dup2(2, 1)
     send_result(conn, lambda: track(*args))
 
 
