@@ -30,6 +30,7 @@ them) and ``timings_s`` (wall time of each stage, summed over the trials it ran)
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import json
 import math
@@ -320,14 +321,17 @@ def run_study(
     if todo:
         _log(f"[simulate] {len(todo)} trial(s)")
         run_simulate(study, raw, seed=seed, jobs=jobs, plans=todo)
-    mapped = 0
-    for p in plans if map_frames else []:
-        if not all((raw / p.name / f"{c.name}_map.mp4").is_file() for c in p.cameras):
-            # A reused trial folder without map videos: rendered here (trial.yaml is replaced, not
-            # written through the hard link).
+    # Reused trial folders without map videos get them here (trial.yaml is replaced, not written
+    # through the hard link), ``jobs`` at a time.
+    need = [
+        p
+        for p in (plans if map_frames else [])
+        if not all((raw / p.name / f"{c.name}_map.mp4").is_file() for c in p.cameras)
+    ]
+    with concurrent.futures.ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+        for p, _ in zip(need, pool.map(add_map_videos, need, [raw / p.name for p in need]), strict=True):
             _log(f"[simulate] {p.name}: map video")
-            add_map_videos(p, raw / p.name)
-            mapped += 1
+    mapped = len(need)
     timings["simulate"] = {
         "trials": len(todo),
         "map_videos_added": mapped,
