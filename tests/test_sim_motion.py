@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from softpipe.errors import SimulationError
 from softpipe.kinematics import Camera, Robot, Segment, camera_poses
@@ -203,19 +204,21 @@ def test_rod_shortened_to_nothing() -> None:
         rod_camera_poses(q, _robot(1), RodModel(), (0.0, 0.0, 9.81))
 
 
-def test_map_sweep_moves_sideways_then_turns_with_parallax() -> None:
-    T = map_sweep(300, span_m=0.25, lift_m=0.12, yaw_deg=55.0, pitch_deg=40.0, move_frames=40)
-    assert T.shape == (300, 4, 4) and np.allclose(T[0], np.eye(4))
+def test_map_sweep_moves_sideways_then_turns_more_and_more_with_parallax() -> None:
+    T = map_sweep(400, span_m=0.25, lift_m=0.12, yaw_deg=55.0, pitch_deg=40.0, move_frames=40)
+    assert T.shape == (400, 4, 4) and np.allclose(T[0], np.eye(4))
     assert np.allclose(T[:, :3, :3] @ np.swapaxes(T[:, :3, :3], 1, 2), np.eye(3), atol=1e-12)
     # The move: a pure sideways translation of span_m along x, at rest at both ends.
     assert np.allclose(T[:40, :3, :3], np.eye(3)) and np.allclose(T[:40, 1:3, 3], 0.0)
     assert T[39, 0, 3] == pytest.approx(0.25) and T[1, 0, 3] < 0.01 * 0.25
-    # Then the sweep: turned up to the amplitudes, from places up to 2 span_m apart, smooth at the join.
-    yaw = np.degrees(np.arctan2(T[40:, 0, 2], T[40:, 2, 2]))
-    assert yaw.max() == pytest.approx(55.0, abs=1.0) and yaw.min() == pytest.approx(-55.0, abs=1.0)
-    assert np.ptp(T[40:, 0, 3]) == pytest.approx(0.5, abs=0.01) and np.ptp(T[40:, 1, 3]) == pytest.approx(
-        0.24, abs=0.01
-    )
+    # Then the sweep: from places 2 span_m and 2 lift_m apart, turned up to the amplitudes, little
+    # at first (the turn grows over the first 60 %).
+    yaw, pitch, _ = Rotation.from_matrix(T[40:, :3, :3]).as_euler("yxz", degrees=True).T
+    assert yaw.max() == pytest.approx(55.0, abs=1.5) and yaw.min() == pytest.approx(-55.0, abs=1.5)
+    assert np.abs(pitch).max() == pytest.approx(40.0, abs=1.5)
+    assert np.abs(yaw[:36]).max() < 0.5 * 55.0
+    assert np.ptp(T[40:, 0, 3]) == pytest.approx(0.5, abs=0.01)
+    assert np.ptp(T[40:, 1, 3]) == pytest.approx(0.24, abs=0.01)
     step = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
     assert step.max() < 0.015  # no jump, at the join either
     with pytest.raises(SimulationError, match="move_frames"):
