@@ -284,6 +284,10 @@ def _wait_for_child(receive: Any, beats: Any, timeout_s: float | None, stall_s: 
             return f"stalled: no frame tracked for {stall_s:.0f} s after {count} frames (a native hang)"
 
 
+#: Below this tracked fraction of its trajectory an ORB-SLAM3 camera without a map video gets a hint
+#: to record one (on paper-sim, a map video raised the tracked fraction of such trials to 1; docs/results.md).
+_MAP_VIDEO_HINT_BELOW = 0.9
+
 #: A calibration scale more than this factor from the scene depth of the move is warned about. On
 #: 88 camera runs scaled by their move (paper-sim, paper-lab x 3, multi-segment) the ratio had
 #: median 1.08 and 5-95 % range 0.90-2.3; 6 were above 2, among them the worst of each study
@@ -862,6 +866,15 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             "backend_info": json_safe(dict(track.info)),
             "intrinsics": str(files.intrinsics.name),
         }
+        tracked = cam_info[cam.name]["tracked_fraction"]
+        mapped = bool(dict(track.info).get("map_video", {}).get("used"))
+        if params.backend == "orbslam3" and tracked < _MAP_VIDEO_HINT_BELOW and not mapped:
+            cam_w.append(
+                f"camera {cam.name}: ORB-SLAM3 tracked {tracked:.0%} of the trajectory frames; a tip "
+                "camera that turns far but moves little sees what its map cannot hold: a map video "
+                "of the scene (trial.yaml cameras[].map_video, docs/trial-folder.md) lets it track the "
+                "trial in a map made beforehand"
+            )
         slam_rows[cam.name] = pd.DataFrame(
             {
                 "backend": params.backend,
