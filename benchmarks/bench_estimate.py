@@ -14,7 +14,8 @@ gives the median run, with every run's frames/s, tracked fraction and ORB-SLAM3 
 
 ORB-SLAM3 is run with its defaults (every frame, fed as soon as its own threads are idle and at
 least 20 a second, ``estimate.orbslam3.pace: mapper``, see softpipe.slam.pacing) and with each
-``--variant`` (``estimate.orbslam3`` keys, comma-separated ``key=value``; by default the fixed rate
+``--variant`` (``estimate.orbslam3`` keys, comma-separated ``key=value``, and the estimate group's
+own keys as ``estimate.key=value``; by default the fixed rate
 of 20 a second, ``pace=rate``, unpaced, ``pace=none``, and every second frame, ``stride=2``).
 COLMAP runs on a short clip (``--colmap-frames`` frames: 2/3 calibration move, 1/3 trajectory) at
 640x480 only: it is offline SfM at about a second a frame.
@@ -119,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
         "--variant",
         action="append",
         default=None,
-        help="ORB-SLAM3 parameters to time beside the defaults, e.g. 'stride=2' or 'stride=2,pace=none' "
+        help="ORB-SLAM3 parameters to time beside the defaults, e.g. 'stride=2' or 'stride=2,pace=none', "
+        "and estimate keys as 'estimate.KEY=VALUE', e.g. 'estimate.slam_max_width=960' "
         "(repeatable; default: pace=rate, pace=none and stride=2)",
     )
     ap.add_argument(
@@ -145,7 +147,14 @@ def main(argv: list[str] | None = None) -> int:
                 timed: list[list[dict[str, Any]]] = [[] for _ in variants]
                 for rep in range(max(1, a.repeat)):  # interleaved: the machine's load hits every variant
                     for k, variant in enumerate(variants):
-                        values = {"backend": "orbslam3", "orbslam3": variant}
+                        # "estimate.KEY" items set the estimate group's own keys, the rest its orbslam3 group.
+                        top = {
+                            k.removeprefix("estimate."): v
+                            for k, v in variant.items()
+                            if k.startswith("estimate.")
+                        }
+                        group = {k: v for k, v in variant.items() if not k.startswith("estimate.")}
+                        values = {"backend": "orbslam3", "orbslam3": group, **top}
                         out = work / "processed" / f"{interim.name}_{k}_{rep}"
                         timed[k].append(_time_estimate(interim, out, values))
                 for variant, runs in zip(variants, timed, strict=True):
