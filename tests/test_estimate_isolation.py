@@ -32,7 +32,7 @@ def raising_child(conn: Any, args: tuple[Any, ...]) -> None:
     conn.close()
 
 
-def _run(child: Any, timeout_s: float = 30.0, retries: int = 1) -> Any:
+def _run(child: Any, timeout_s: float = 30.0, retries: int = 1, stall_s: float = 0.0) -> Any:
     return _run_backend(
         "orbslam3",
         Path("tip.mp4"),
@@ -42,6 +42,7 @@ def _run(child: Any, timeout_s: float = 30.0, retries: int = 1) -> Any:
         retries=retries,
         timeout_s=timeout_s,
         child_main=child,
+        stall_s=stall_s,
     )
 
 
@@ -71,34 +72,14 @@ def test_a_child_that_stops_beating_is_stopped_as_stalled() -> None:
 
     start = time.monotonic()
     with pytest.raises(SlamError, match=r"1 time\(s\): stalled: no frame tracked for 2 s after 3 frames"):
-        _run_backend(
-            "orbslam3",
-            Path("tip.mp4"),
-            None,
-            {},
-            isolate=True,
-            retries=0,
-            timeout_s=100.0,
-            child_main=stalling_child,
-            stall_s=2.0,
-        )
+        _run(stalling_child, timeout_s=100.0, retries=0, stall_s=2.0)
     assert time.monotonic() - start < 20  # not the 100 s time limit
 
 
 def test_a_child_that_never_beats_is_not_stalled() -> None:
     # COLMAP calls no heartbeat: only the time limit stops it.
     with pytest.raises(SlamError, match=r"no result after 3 s"):
-        _run_backend(
-            "orbslam3",
-            Path("tip.mp4"),
-            None,
-            {},
-            isolate=True,
-            retries=0,
-            timeout_s=3.0,
-            child_main=hanging_child,
-            stall_s=1.0,
-        )
+        _run(hanging_child, timeout_s=3.0, retries=0, stall_s=1.0)
 
 
 def test_calibration_moves_that_cannot_set_the_scale_are_named() -> None:
