@@ -401,6 +401,14 @@ def test_orbslam3_is_given_the_trajectory_start_rate_and_calibration_length() ->
         "calibration_baseline_m": 0.1,
     }
     assert _backend_params(EstimateParams(), "tip", t_ns, 0, 30.0)["calibration_baseline_m"] is None
+    # The trial's map video, unless turned off; only ORB-SLAM3 takes one.
+    video = Path("/trials/t/tip_map.mp4")
+    assert _backend_params(EstimateParams(), "tip", t_ns, 60, 30.0, 0.05, video)["map_video"] == str(video)
+    off = EstimateParams(use_map_video=False)
+    assert "map_video" not in _backend_params(off, "tip", t_ns, 60, 30.0, 0.05, video)
+    assert "map_video" not in _backend_params(
+        EstimateParams(backend="colmap"), "tip", t_ns, 60, 30.0, 0.05, video
+    )
 
 
 def _tri_trial(tmp_path: Path) -> tuple[Path, pd.DataFrame]:

@@ -867,7 +867,15 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             "intrinsics": str(files.intrinsics.name),
         }
         tracked = cam_info[cam.name]["tracked_fraction"]
-        mapped = bool(dict(track.info).get("map_video", {}).get("used"))
+        map_info = dict(track.info).get("map_video", {})
+        mapped = bool(map_info.get("used"))
+        if mapped and (map_info["map_segments"] > 1 or map_info["last_state"] != "ok"):
+            cam_w.append(
+                f"camera {cam.name}: ORB-SLAM3 tracked {map_info['tracked_fraction']:.0%} of the map video "
+                f"{Path(map_info['video']).name} in {map_info['map_segments']} map(s) (its last frame: "
+                f"{map_info['last_state']}): the trial may not be tracked in the map it built (turn the "
+                "camera more slowly, or move it further sideways, while recording it)"
+            )
         if params.backend == "orbslam3" and tracked < _MAP_VIDEO_HINT_BELOW and not mapped:
             cam_w.append(
                 f"camera {cam.name}: ORB-SLAM3 tracked {tracked:.0%} of the trajectory frames; a tip "
