@@ -5,9 +5,10 @@ What the backend does for one camera:
 1. Writes an ORB-SLAM3 settings file (OpenCV YAML, the ``Camera.*`` / ``ORBextractor.*`` keys of
    ORB-SLAM3's settings parser) from the intrinsics and the parameters, and always passes a local
    vocabulary file (``pyorbslam3.vocabulary_path()`` would download the stock one: never called).
-2. Feeds the frames with timestamps ``frame / fps`` and records per frame the tracking state, the
-   pose ``T_slam_C`` (``TrackResult.pose_wc``: camera in the map's world frame) and the number of
-   tracked map points.
+2. Feeds the camera's map video first when it has one (``map_video``, see :func:`_feed_map_video`),
+   then the frames with timestamps ``frame / fps`` (after the map video's), and records per frame
+   the tracking state, the pose ``T_slam_C`` (``TrackResult.pose_wc``: camera in the map's world
+   frame) and the number of tracked map points.
 3. Follows ORB-SLAM3's maps. ORB-SLAM3 writes its Atlas events to stdout; the backend redirects
    the process's stdout file descriptor to a log while it runs (library code must not print) and
    reads ``Creation of new map with id``, ``Reseting active map`` and ``Change to map with id``
@@ -121,7 +122,7 @@ DEFAULTS: dict[str, Any] = {
     # the calibration move's length, m (filled in by the estimate stage from trial.yaml)
     "calibration_baseline_m": None,
     # A video of the scene by the same camera (trial.yaml ``map_video``, filled in by the estimate
-    # stage): fed before the frames, so that they are tracked in the map it built. See _MapPhase.
+    # stage): fed before the frames, so that they are tracked in the map it built. See _feed_map_video.
     "map_video": None,
 }
 
