@@ -262,3 +262,27 @@ def test_drops_never_hit_the_straight_start_t0() -> None:
         else:
             assert dropped == drawn
     assert moved > 0  # the rule was exercised
+
+
+def test_a_map_video_is_written_and_named_and_changes_nothing_else(trial: Path, tmp_path: Path) -> None:
+    from softpipe.sources.trial import load_trial
+    from softpipe.sources.video import index_video
+    from softpipe.stages.simulate import add_map_videos
+
+    mapped = write_trial(dataclasses.replace(_small(), map_frames=60), tmp_path / "with")
+    loaded = load_trial(mapped)
+    assert loaded.files("tip").map_video == mapped / "tip_map.mp4"
+    index = index_video(mapped / "tip_map.mp4")
+    assert (index.n_frames, index.width, index.height) == (60, 640, 360)
+    # Its own random stream: every other file is the trial written without it, byte for byte.
+    plain, with_map = _digest(trial), _digest(mapped)
+    assert with_map.pop("tip_map.mp4") and with_map.pop("trial.yaml") != plain.pop("trial.yaml")
+    assert with_map == plain
+    # Added afterwards to a copy of the plain folder: the same video, and trial.yaml names it.
+    copy = tmp_path / "copy" / trial.name
+    copy.parent.mkdir()
+    subprocess.run(["cp", "-r", str(trial), str(copy)], check=True)
+    assert add_map_videos(dataclasses.replace(_small(), map_frames=60), copy) == [copy / "tip_map.mp4"]
+    assert _digest(copy)["tip_map.mp4"] == _digest(mapped)["tip_map.mp4"]
+    assert load_trial(copy).files("tip").map_video == copy / "tip_map.mp4"
+    assert add_map_videos(dataclasses.replace(_small(), map_frames=60), copy) == []  # already there

@@ -319,6 +319,7 @@ def write_trial(plan: TrialPlan, out_dir: Path | str) -> Path:
     d = {s.name: s.delta_radius_m for s in plan.segments}
     theta_max = plan.motion.theta_max([s.delta_radius_m for s in plan.segments])
 
+    T_map0 = _straight_poses(plan) if plan.map_frames > 0 else None  # where add_map_videos starts them
     with atomic_path(target) as tmp:
         tmp.mkdir(parents=True)
         for ci, cam in enumerate(plan.cameras):
@@ -333,9 +334,9 @@ def write_trial(plan: TrialPlan, out_dir: Path | str) -> Path:
                 tmp / f"{cam.name}.mp4", frames(), tl.t_camera_ns, fps_nominal=plan.motion.fps, crf=plan.crf
             )
             write_timestamps_file(tmp / f"{cam.name}_pts.txt", tl.t_camera_ns)
-            if plan.map_frames > 0:
-                T0 = _straight_poses(plan)
-                _write_map_video(plan, scene, T0[ci], tmp / f"{cam.name}_map.mp4", _map_seed(plan, cam.name))
+            if T_map0 is not None:
+                path = tmp / f"{cam.name}_map.mp4"
+                _write_map_video(plan, scene, T_map0[ci], path, _map_seed(plan, cam.name))
         c = plan.camera
         write_intrinsics(
             tmp / "intrinsics.yaml",
