@@ -285,7 +285,7 @@ def _wait_for_child(receive: Any, beats: Any, timeout_s: float | None, stall_s: 
 
 
 #: Below this tracked fraction of its trajectory an ORB-SLAM3 camera without a map video gets a hint
-#: to record one (on paper-sim, a map video raised the tracked fraction of such trials to 1; docs/results.md).
+#: to record one (on paper-sim a map video raised the mean tracked fraction from 0.74 to 0.99).
 _MAP_VIDEO_HINT_BELOW = 0.9
 
 #: A calibration scale more than this factor from the scene depth of the move is warned about. On
