@@ -35,10 +35,18 @@ def test_reconstructs_a_tiny_bending_sequence() -> None:
     rmse = float(np.sqrt(np.mean(np.sum((ref - (s * est @ R.T + t)) ** 2, axis=1))))
     path = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
     assert rmse < 0.02 * path, (rmse, path)
-    # Rotations agree after the same alignment (SfM has no monocular drift over 20 frames).
-    dR = np.einsum("ij,njk,nlk->nil", R, tr.T_slam_C[ok, :3, :3], poses[ok, :3, :3])
+    # Orientations, independent of the world frames: each frame's rotation relative to the first.
+    # (Through the position fit's R instead, a path that is nearly a line leaves R free to turn
+    # about it: 1.1-1.8 degrees in 24 runs, 2.6 once in CI, the same offset on every frame.)
+    Re, Rt = tr.T_slam_C[ok, :3, :3], poses[ok, :3, :3]
+    rel_e = np.einsum("ji,njk->nik", Re[0], Re)
+    rel_t = np.einsum("ji,njk->nik", Rt[0], Rt)
+    dR = np.einsum("nji,njk->nik", rel_e, rel_t)
     ang = np.degrees(np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)))
-    assert ang.max() < 2.0
+    turned = np.degrees(np.arccos(np.clip((np.trace(rel_t, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert turned.max() > 30  # the camera did turn (68 degrees)
+    # Measured: 0.13-0.42 degrees at most over 12 runs; a wrong convention is tens of degrees off.
+    assert ang.max() < 1.5, ang.max()
     assert tr.map_points is not None and len(tr.map_points) > 100
     assert tr.tracked_points[ok].min() > 20
     assert tr.info["kept_model"] in {m["model"] for m in tr.info["maps"]}
