@@ -629,19 +629,12 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         if fdf.empty:
             raise TrialError(f"{interim_dir / 'frames.parquet'}: no frames for camera {cam.name!r}")
         vindex = index_video(files.video, files.timestamps)
-        if files.map_video is not None and params.use_map_video:
-            if params.backend != "orbslam3":
-                cam_w.append(
-                    f"camera {cam.name}: map_video {files.map_video.name} not used: only the orbslam3 "
-                    f"backend builds its map from it (backend {params.backend!r})"
-                )
-            else:
-                mindex = index_video(files.map_video)
-                if (mindex.width, mindex.height) != (vindex.width, vindex.height):
-                    raise TrialError(
-                        f"{files.map_video}: map video is {mindex.width}x{mindex.height}; expected the "
-                        f"trial video's {vindex.width}x{vindex.height} (same camera, same mode)"
-                    )
+        # Its resolution was checked by ingest (ingest.json cameras.<name>.map_video).
+        if files.map_video is not None and params.use_map_video and params.backend != "orbslam3":
+            cam_w.append(
+                f"camera {cam.name}: map_video {files.map_video.name} not used: only the orbslam3 "
+                f"backend builds its map from it (backend {params.backend!r})"
+            )
         intr, note = fit_to_video(read_intrinsics(files.intrinsics), vindex.width, vindex.height)
         if note:
             cam_w.append(f"camera {cam.name}: {note}")
