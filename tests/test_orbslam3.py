@@ -170,11 +170,22 @@ def test_settings_yaml_reads_back_in_opencv(tmp_path: Path) -> None:
         ({"calibration_baseline_m": -0.05}, ArgumentError, r"calibration_baseline_m: found -0.05"),
         ({"pace": "fast"}, ArgumentError, r"pace: found 'fast'; expected one of mapper, rate, none"),
         ({"pace_fps": -1}, ArgumentError, r"pace_fps: found -1; expected a number >= 0"),
+        ({"pace_overlap": 1.5}, ArgumentError, r"pace_overlap: found 1.5; expected 0..1 \(0: off\)"),
     ],
 )
 def test_bad_params(params: dict[str, object], error: type[Exception], match: str) -> None:
     with pytest.raises(error, match=match):
         O.OrbSlam3Backend().run([], intrinsics(320, 240), params)
+
+
+def test_pace_overlap_auto_is_on_with_a_map_video_only() -> None:
+    assert O.DEFAULTS["pace_overlap"] == "auto"
+    assert O.pace_overlap({"pace_overlap": "auto", "map_video": "/x/tip_map.mp4"}) == O.OVERLAP_WITH_MAP_VIDEO
+    assert O.pace_overlap({"pace_overlap": "auto", "map_video": None}) == 0.0
+    assert O.pace_overlap({"pace_overlap": 0.8, "map_video": None}) == 0.8
+    assert O.pace_overlap({"pace_overlap": 0, "map_video": "/x/tip_map.mp4"}) == 0.0
+    with pytest.raises(ArgumentError, match=r"pace_overlap: found 'yes'; expected 0..1 \(0: off\) or 'auto'"):
+        O.OrbSlam3Backend().run([], intrinsics(320, 240), {"pace_overlap": "yes"})
 
 
 def test_bad_frame_size() -> None:

@@ -135,6 +135,56 @@ def test_the_mapper_pacer_feeds_no_later_than_its_interval() -> None:
         assert pacer.info()["interval_frames"] == 1
 
 
+def _timed_before(pacer: MapperPacer) -> float:
+    t0 = time.perf_counter()
+    pacer.before()
+    return time.perf_counter() - t0
+
+
+@linux
+def test_with_overlap_frames_go_at_once_while_the_points_hold_then_wait() -> None:
+    with _watched(0.4) as (worker, watch):  # a keyframe that takes 400 ms to map
+        pacer = MapperPacer(watch, max_interval_s=2.0, overlap=0.9, overlap_frames=3)
+        pacer.before()  # frame 0: fed at once
+        pacer.after(200)  # ... tracked 200 points and queued a keyframe
+        worker.go()
+        assert _timed_before(pacer) < 0.2  # 200 >= 0.9 * 200: fed while the worker maps
+        pacer.after(185)
+        assert _timed_before(pacer) < 0.2  # 185 >= 180 (0.9 of the keyframe's 200)
+        pacer.after(170)  # below 180: this frame would ask for a keyframe; wait for the worker
+        waited = _timed_before(pacer)
+        assert worker.done.is_set() and waited > 0.1
+        info = pacer.info()
+        assert info["overlap_frames"] == 2 and info["busy_frames"] == 1 and info["interval_frames"] == 0
+
+
+@linux
+def test_overlap_feeds_at_most_overlap_frames_in_a_row() -> None:
+    with _watched(0.6) as (worker, watch):
+        pacer = MapperPacer(watch, max_interval_s=2.0, overlap=0.9, overlap_frames=2)
+        pacer.before()
+        pacer.after(200)
+        worker.go()
+        for _ in range(2):
+            assert _timed_before(pacer) < 0.25
+            pacer.after(200)  # as many points as the keyframe: no keyframe wanted
+        assert _timed_before(pacer) > 0.1  # the third in a row waits all the same
+        assert worker.done.is_set()
+        assert pacer.info()["overlap_frames"] == 2
+
+
+@linux
+def test_without_overlap_or_points_every_frame_waits_for_the_threads() -> None:
+    for overlap, points in [(0.0, 200), (0.9, None)]:
+        with _watched(0.2) as (worker, watch):
+            pacer = MapperPacer(watch, max_interval_s=2.0, overlap=overlap)
+            pacer.before()
+            pacer.after(points)
+            worker.go()
+            assert _timed_before(pacer) > 0.1
+            assert worker.done.is_set() and pacer.info()["overlap_frames"] == 0
+
+
 def test_the_rate_pacer_keeps_the_rate() -> None:
     pacer = RatePacer(50.0)
     t0 = time.perf_counter()

@@ -99,6 +99,10 @@ DEFAULTS: dict[str, Any] = {
     # goes (so is pace_fps 0 with "rate").
     "pace": "mapper",
     "pace_fps": 20.0,
+    # "mapper" only: feed a frame at once while local mapping works when the last frame tracked at
+    # least this share of the map points of the frame it maps (0: every frame waits for it; see
+    # softpipe.slam.pacing.MapperPacer). "auto": OVERLAP_WITH_MAP_VIDEO with a map video, else 0.
+    "pace_overlap": "auto",
     # Track every stride-th frame from the trajectory start on (1: every frame); the frames between
     # two tracked ones get the SE(3) interpolation of their poses (see softpipe.slam.base.fill_skipped).
     "stride": 1,
@@ -125,6 +129,22 @@ DEFAULTS: dict[str, Any] = {
     # stage): fed before the frames, so that they are tracked in the map it built. See _feed_map_video.
     "map_video": None,
 }
+
+#: ``pace_overlap: auto`` with a map video. Measured on the 63 paper-sim trials with map videos
+#: (docs/results.md, "Frames fed while ORB-SLAM3 maps"): tracked >= 95 % in 60 against 62, projected
+#: e_t mean 0.09 % against 0.17, the estimate stage 27 % faster. Without a map video the same
+#: overlap lost trajectories ORB-SLAM3 tracks fully when every frame waits (e_t mean 0.26 against
+#: 0.19 %, 3 trials above 1 %): there it stays off.
+OVERLAP_WITH_MAP_VIDEO = 0.95
+
+
+def pace_overlap(p: Mapping[str, Any]) -> float:
+    """The pacer's overlap for checked params ``p``: ``pace_overlap``, with "auto" resolved."""
+    value = p["pace_overlap"]
+    if value == "auto":
+        return OVERLAP_WITH_MAP_VIDEO if p["map_video"] else 0.0
+    return float(value)
+
 
 #: Retry j (1-based) extracts ``n_features * RETRY_FEATURE_FACTORS[j - 1]`` ORB features (then the
 #: factors repeat). Which features ORB-SLAM3 keeps decides which frame pair initialises the map and
@@ -280,6 +300,13 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
         )
     if not float(p["pace_fps"]) >= 0.0:
         raise ArgumentError(f"estimate.orbslam3.pace_fps: found {p['pace_fps']}; expected a number >= 0")
+    overlap = p["pace_overlap"]
+    if overlap != "auto" and not (
+        isinstance(overlap, (int, float)) and not isinstance(overlap, bool) and 0.0 <= overlap <= 1.0
+    ):
+        raise ArgumentError(
+            f"estimate.orbslam3.pace_overlap: found {overlap!r}; expected 0..1 (0: off) or 'auto'"
+        )
     if not 0.0 <= float(p["retry_below"]) <= 1.0:
         raise ArgumentError(f"estimate.orbslam3.retry_below: found {p['retry_below']}; expected 0..1")
     if int(p["min_th_fast"]) > int(p["ini_th_fast"]):
@@ -642,7 +669,7 @@ def _feed_map_video(
         gray = to_gray(NAME, j, img, width, height)
         pacer.before()
         res = slam.track_monocular(gray, j / fps)
-        pacer.after()
+        pacer.after(int(res.num_tracked_points))
         heartbeat()
         seg, new = map_events(reader.read(), -1, seg, started=n > 0)
         events.extend(dict(e, map_video_frame=j) for e in new)
@@ -837,7 +864,7 @@ class OrbSlam3Backend:
                 misses = 0
                 stopped = False
                 pacing: dict[str, Any] = {}
-                pacer = make_pacer(str(p["pace"]), float(p["pace_fps"]), threads)
+                pacer = make_pacer(str(p["pace"]), float(p["pace_fps"]), threads, pace_overlap(p))
                 t_off = 0.0  # timestamp of frame 0: after the map video's frames
                 mapped: dict[str, Any] = {}
                 try:
@@ -860,7 +887,7 @@ class OrbSlam3Backend:
                             )
                         pacer.before()
                         res = slam.track_monocular(gray, i / fps + t_off)
-                        pacer.after()
+                        pacer.after(int(res.num_tracked_points))
                         heartbeat()
                         seg, new_events = map_events(reader.read(), i, seg, started=bool(states or mapped))
                         events.extend(new_events)

@@ -102,8 +102,8 @@ class Pacer(Protocol):
     def before(self) -> None:
         """Wait, if need be, before the next frame is fed."""
 
-    def after(self) -> None:
-        """The frame has been tracked."""
+    def after(self, points: int | None = None) -> None:
+        """The frame has been tracked (with ``points`` map points, where the tracker says)."""
 
     def info(self) -> dict[str, Any]:
         """What the pacing did (for estimate.json)."""
@@ -117,7 +117,7 @@ class NoPacer:
     def before(self) -> None:
         return None
 
-    def after(self) -> None:
+    def after(self, points: int | None = None) -> None:
         return None
 
     def info(self) -> dict[str, Any]:
@@ -146,7 +146,7 @@ class RatePacer:
             self._waited += wait
         self._n += 1
 
-    def after(self) -> None:
+    def after(self, points: int | None = None) -> None:
         return None
 
     def info(self) -> dict[str, Any]:
@@ -164,6 +164,14 @@ class MapperPacer:
     whenever they worked, and none of them is running or runnable at its end (a thread waiting for
     a CPU uses none but is not idle). With ``max_interval_s`` = 1 / fps the frames come no slower
     than :class:`RatePacer` would feed them, and sooner wherever the threads have nothing to do.
+
+    With ``overlap`` r > 0 a frame is also fed at once while the threads work, when the last frame
+    tracked at least r times the map points of the frame that set them working (the keyframe
+    they are mapping): ORB-SLAM3's monocular tracker asks for a keyframe only once it tracks fewer
+    than 0.9 of its reference keyframe's points (``Tracking::NeedNewKeyFrame``), so such a frame
+    would not have been made a keyframe even by idle threads, and waiting for them gains nothing.
+    At most ``overlap_frames`` frames in a row are fed so; then, or once the points fall below r
+    of the keyframe's, the pacer waits as without overlap. 0: every frame waits (as before).
     """
 
     mode = "mapper"
@@ -175,8 +183,12 @@ class MapperPacer:
         window_s: float = IDLE_WINDOW_S,
         cpu_ns: int = IDLE_CPU_NS,
         poll_s: float = POLL_S,
+        overlap: float = 0.0,
+        overlap_frames: int = 3,
     ) -> None:
         self.watch = watch
+        self.overlap = float(overlap)
+        self.overlap_frames = int(overlap_frames)
         self.max_interval_s = float(max_interval_s)
         self.window_s = float(window_s)
         self.cpu_ns = int(cpu_ns)
@@ -188,9 +200,23 @@ class MapperPacer:
         self._on_interval = 0
         self._busy = 0
         self._frames = 0
+        self._points: int | None = None  # map points the last frame tracked
+        self._fed_idle = True  # the last frame was fed to idle threads
+        self._kf_points: int | None = None  # points of the frame whose keyframe the threads map
+        self._run = 0  # frames fed in a row while the threads worked
+        self._overlapped = 0
 
-    def after(self) -> None:
+    def after(self, points: int | None = None) -> None:
         self._ref = (time.perf_counter(), self.watch.cpu_ns())
+        self._points = points
+
+    def _may_overlap(self) -> bool:
+        """Whether the next frame may go at once now that the threads work (see the class)."""
+        if self.overlap <= 0.0 or self._points is None or self._run >= self.overlap_frames:
+            return False
+        if self._fed_idle:  # the last frame went to idle threads, which then began: its keyframe
+            self._kf_points = self._points
+        return self._kf_points is not None and self._points >= self.overlap * self._kf_points
 
     def before(self) -> None:
         self._frames += 1
@@ -199,19 +225,26 @@ class MapperPacer:
             self._fed = t_start
             return
         t_ref, cpu_ref = self._ref
-        busy = False
+        busy = idle = overlapped = False
         while True:
             now, cpu = time.perf_counter(), self.watch.cpu_ns()
             if cpu - cpu_ref > self.cpu_ns:
                 t_ref, cpu_ref = now, cpu  # they worked: a fresh window from here
                 busy = True
+                if self._may_overlap():
+                    overlapped = True
+                    break
             elif now - t_ref >= self.window_s and not self.watch.running():
+                idle = True
                 break
             if now - self._fed >= self.max_interval_s:
                 self._on_interval += 1
                 break
             time.sleep(self.poll_s)
-        self._busy += busy
+        self._busy += busy and not overlapped
+        self._overlapped += overlapped
+        self._fed_idle = idle
+        self._run = 0 if idle else self._run + 1
         self._fed = time.perf_counter()
         self._waited += self._fed - t_start
 
@@ -224,6 +257,8 @@ class MapperPacer:
             "wait_s": self._waited,
             "busy_frames": self._busy,  # frames that waited while the threads worked
             "interval_frames": self._on_interval,  # ... and were fed at max_interval_s, still busy
+            "overlap": self.overlap,
+            "overlap_frames": self._overlapped,  # fed at once while the threads worked (overlap > 0)
             "threads_cpu_s": (self.watch.cpu_ns() - self._cpu0) / 1e9,
         }
 
@@ -235,7 +270,7 @@ MAX_IDLE_WAIT_S = 1.0
 PACE_MODES = ("mapper", "rate", "none")
 
 
-def make_pacer(mode: str, fps: float, watch: ThreadWatch | None) -> Pacer:
+def make_pacer(mode: str, fps: float, watch: ThreadWatch | None, overlap: float = 0.0) -> Pacer:
     """The pacer for ``mode`` ("mapper", "rate" or "none"); "rate" with ``fps`` 0 is "none".
 
     "mapper" feeds no slower than ``fps`` (with 0: waits for idle threads up to
@@ -256,7 +291,7 @@ def make_pacer(mode: str, fps: float, watch: ThreadWatch | None) -> Pacer:
                 why = f"the threads' CPU clocks cannot be read ({err})"
         if not why:
             assert watch is not None
-            return MapperPacer(watch, 1.0 / fps if fps > 0 else MAX_IDLE_WAIT_S)
+            return MapperPacer(watch, 1.0 / fps if fps > 0 else MAX_IDLE_WAIT_S, overlap=overlap)
         if fps > 0:
             return RatePacer(fps, note=f"pace mapper not available: {why}; paced at {fps:g} frames/s")
         return NoPacer()
