@@ -174,6 +174,21 @@ def test_overlap_feeds_at_most_overlap_frames_in_a_row() -> None:
 
 
 @linux
+def test_overlap_waits_after_a_frame_whose_points_fell_from_the_one_before() -> None:
+    with _watched(0.4) as (worker, watch):
+        pacer = MapperPacer(watch, max_interval_s=2.0, overlap=0.9, overlap_frames=3, overlap_fall=0.03)
+        pacer.before()
+        pacer.after(200)
+        pacer.before()  # the threads idle: fed after one idle window
+        pacer.after(196)  # 2 % fewer than the frame before, and the keyframe's frame
+        worker.go()
+        assert _timed_before(pacer) < 0.2  # a fall within 3 %: fed while the worker maps
+        pacer.after(188)  # 4 % fewer than the frame before, still >= 0.9 of the keyframe's 196
+        assert _timed_before(pacer) > 0.1  # the points fall: this frame waits
+        assert worker.done.is_set() and pacer.info()["overlap_frames"] == 1
+
+
+@linux
 def test_without_overlap_or_points_every_frame_waits_for_the_threads() -> None:
     for overlap, points in [(0.0, 200), (0.9, None)]:
         with _watched(0.2) as (worker, watch):

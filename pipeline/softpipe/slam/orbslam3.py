@@ -101,8 +101,12 @@ DEFAULTS: dict[str, Any] = {
     "pace_fps": 20.0,
     # "mapper" only: feed a frame at once while local mapping works when the last frame tracked at
     # least this share of the map points of the frame it maps (0: every frame waits for it; see
-    # softpipe.slam.pacing.MapperPacer). "auto": OVERLAP_WITH_MAP_VIDEO with a map video, else 0.
+    # softpipe.slam.pacing.MapperPacer). "auto": OVERLAP.
     "pace_overlap": "auto",
+    # ... but not after a frame that tracked more than this fraction fewer points than the one
+    # before it (null: not checked). "auto": not checked with a map video,
+    # OVERLAP_FALL_WITHOUT_MAP_VIDEO without one.
+    "pace_overlap_fall": "auto",
     # Track every stride-th frame from the trajectory start on (1: every frame); the frames between
     # two tracked ones get the SE(3) interpolation of their poses (see softpipe.slam.base.fill_skipped).
     "stride": 1,
@@ -130,20 +134,25 @@ DEFAULTS: dict[str, Any] = {
     "map_video": None,
 }
 
-#: ``pace_overlap: auto`` with a map video. Measured on the 63 paper-sim trials with map videos
-#: (docs/results.md, "Frames fed while ORB-SLAM3 maps"): tracked >= 95 % in 60 against 62, projected
-#: e_t mean 0.09 % against 0.17, the estimate stage 27 % faster. Without a map video the same
-#: overlap lost trajectories ORB-SLAM3 tracks fully when every frame waits (e_t mean 0.26 against
-#: 0.19 %, 3 trials above 1 %): there it stays off.
-OVERLAP_WITH_MAP_VIDEO = 0.95
+#: ``pace_overlap: auto``. Measured on the 63 paper-sim trials (docs/results.md, "Frames fed while
+#: ORB-SLAM3 maps"). With map videos: tracked >= 95 % in 60 against 62 with every frame waiting,
+#: projected e_t mean 0.09 % against 0.17, the estimate stage 27 % faster.
+OVERLAP = 0.95
+#: ``pace_overlap_fall: auto`` without a map video. Without map videos the overlap alone lost
+#: trajectories ORB-SLAM3 tracks fully when every frame waits (e_t mean 0.26 against 0.19 %, 3
+#: trials above 1 %): on a fast bend the tracked points fall every frame. Not overlapping after a
+#: frame that tracked 3 % fewer points than the one before: e_t mean 0.19 %, median 0.11 against 0.13,
+#: tracked >= 95 % in 52 % against 51 %. With a map video it is not checked (the figures above).
+OVERLAP_FALL_WITHOUT_MAP_VIDEO = 0.03
 
 
-def pace_overlap(p: Mapping[str, Any]) -> float:
-    """The pacer's overlap for checked params ``p``: ``pace_overlap``, with "auto" resolved."""
-    value = p["pace_overlap"]
-    if value == "auto":
-        return OVERLAP_WITH_MAP_VIDEO if p["map_video"] else 0.0
-    return float(value)
+def pace_overlap(p: Mapping[str, Any]) -> tuple[float, float | None]:
+    """The pacer's overlap and fall check for checked params ``p``, with "auto" resolved."""
+    overlap = OVERLAP if p["pace_overlap"] == "auto" else float(p["pace_overlap"])
+    fall = p["pace_overlap_fall"]
+    if fall == "auto":
+        return overlap, None if p["map_video"] else OVERLAP_FALL_WITHOUT_MAP_VIDEO
+    return overlap, None if fall is None else float(fall)
 
 
 #: Retry j (1-based) extracts ``n_features * RETRY_FEATURE_FACTORS[j - 1]`` ORB features (then the
@@ -300,13 +309,12 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
         )
     if not float(p["pace_fps"]) >= 0.0:
         raise ArgumentError(f"estimate.orbslam3.pace_fps: found {p['pace_fps']}; expected a number >= 0")
-    overlap = p["pace_overlap"]
-    if overlap != "auto" and not (
-        isinstance(overlap, (int, float)) and not isinstance(overlap, bool) and 0.0 <= overlap <= 1.0
-    ):
-        raise ArgumentError(
-            f"estimate.orbslam3.pace_overlap: found {overlap!r}; expected 0..1 (0: off) or 'auto'"
-        )
+    for key, off in (("pace_overlap", "0: off"), ("pace_overlap_fall", "null: not checked")):
+        value = p[key]
+        if value == "auto" or (value is None and key == "pace_overlap_fall"):
+            continue
+        if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0):
+            raise ArgumentError(f"estimate.orbslam3.{key}: found {value!r}; expected 0..1 ({off}) or 'auto'")
     if not 0.0 <= float(p["retry_below"]) <= 1.0:
         raise ArgumentError(f"estimate.orbslam3.retry_below: found {p['retry_below']}; expected 0..1")
     if int(p["min_th_fast"]) > int(p["ini_th_fast"]):
@@ -864,7 +872,12 @@ class OrbSlam3Backend:
                 misses = 0
                 stopped = False
                 pacing: dict[str, Any] = {}
-                pacer = make_pacer(str(p["pace"]), float(p["pace_fps"]), threads, pace_overlap(p))
+                pacer = make_pacer(
+                    str(p["pace"]),
+                    float(p["pace_fps"]),
+                    threads,
+                    *pace_overlap(p),
+                )
                 t_off = 0.0  # timestamp of frame 0: after the map video's frames
                 mapped: dict[str, Any] = {}
                 try:

@@ -172,6 +172,10 @@ class MapperPacer:
     would not have been made a keyframe even by idle threads, and waiting for them gains nothing.
     At most ``overlap_frames`` frames in a row are fed so; then, or once the points fall below r
     of the keyframe's, the pacer waits as without overlap. 0: every frame waits (as before).
+    ``overlap_fall`` (a fraction, or None: not checked): nor does a frame go at once when the last
+    frame tracked more than this fraction fewer points than the frame before it: where the view
+    leaves the map (a fast bend) the points fall every frame, and the next frame is likely to be
+    one the tracker wants as a keyframe.
     """
 
     mode = "mapper"
@@ -185,10 +189,12 @@ class MapperPacer:
         poll_s: float = POLL_S,
         overlap: float = 0.0,
         overlap_frames: int = 3,
+        overlap_fall: float | None = None,
     ) -> None:
         self.watch = watch
         self.overlap = float(overlap)
         self.overlap_frames = int(overlap_frames)
+        self.overlap_fall = overlap_fall
         self.max_interval_s = float(max_interval_s)
         self.window_s = float(window_s)
         self.cpu_ns = int(cpu_ns)
@@ -201,6 +207,7 @@ class MapperPacer:
         self._busy = 0
         self._frames = 0
         self._points: int | None = None  # map points the last frame tracked
+        self._points_before: int | None = None  # ... and the frame before it
         self._fed_idle = True  # the last frame was fed to idle threads
         self._kf_points: int | None = None  # points of the frame whose keyframe the threads map
         self._run = 0  # frames fed in a row while the threads worked
@@ -208,7 +215,7 @@ class MapperPacer:
 
     def after(self, points: int | None = None) -> None:
         self._ref = (time.perf_counter(), self.watch.cpu_ns())
-        self._points = points
+        self._points_before, self._points = self._points, points
 
     def _may_overlap(self) -> bool:
         """Whether the next frame may go at once now that the threads work (see the class)."""
@@ -216,6 +223,12 @@ class MapperPacer:
             return False
         if self._fed_idle:  # the last frame went to idle threads, which then began: its keyframe
             self._kf_points = self._points
+        if (
+            self.overlap_fall is not None
+            and self._points_before is not None
+            and self._points < (1.0 - self.overlap_fall) * self._points_before
+        ):
+            return False
         return self._kf_points is not None and self._points >= self.overlap * self._kf_points
 
     def before(self) -> None:
@@ -258,6 +271,7 @@ class MapperPacer:
             "busy_frames": self._busy,  # frames that waited while the threads worked
             "interval_frames": self._on_interval,  # ... and were fed at max_interval_s, still busy
             "overlap": self.overlap,
+            "overlap_fall": self.overlap_fall,
             "overlap_frames": self._overlapped,  # fed at once while the threads worked (overlap > 0)
             "threads_cpu_s": (self.watch.cpu_ns() - self._cpu0) / 1e9,
         }
@@ -270,7 +284,9 @@ MAX_IDLE_WAIT_S = 1.0
 PACE_MODES = ("mapper", "rate", "none")
 
 
-def make_pacer(mode: str, fps: float, watch: ThreadWatch | None, overlap: float = 0.0) -> Pacer:
+def make_pacer(
+    mode: str, fps: float, watch: ThreadWatch | None, overlap: float = 0.0, overlap_fall: float | None = None
+) -> Pacer:
     """The pacer for ``mode`` ("mapper", "rate" or "none"); "rate" with ``fps`` 0 is "none".
 
     "mapper" feeds no slower than ``fps`` (with 0: waits for idle threads up to
@@ -291,7 +307,9 @@ def make_pacer(mode: str, fps: float, watch: ThreadWatch | None, overlap: float 
                 why = f"the threads' CPU clocks cannot be read ({err})"
         if not why:
             assert watch is not None
-            return MapperPacer(watch, 1.0 / fps if fps > 0 else MAX_IDLE_WAIT_S, overlap=overlap)
+            return MapperPacer(
+                watch, 1.0 / fps if fps > 0 else MAX_IDLE_WAIT_S, overlap=overlap, overlap_fall=overlap_fall
+            )
         if fps > 0:
             return RatePacer(fps, note=f"pace mapper not available: {why}; paced at {fps:g} frames/s")
         return NoPacer()
