@@ -35,6 +35,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from softpipe.params import parse_params
 from softpipe.sim.presets import TrialPlan, study_plans
 from softpipe.stages.estimate import EstimateParams, run_estimate
@@ -97,18 +99,18 @@ def _summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return row
 
 
-def _variant(text: str) -> dict[str, float | str]:
-    """``'stride=1,pace=rate'`` -> ``{'stride': 1, 'pace': 'rate'}`` (numbers become numbers)."""
-    out: dict[str, float | str] = {}
+def _variant(text: str) -> dict[str, Any]:
+    """``'stride=1,pace=rate,pace_overlap_fall=null'`` -> ``{'stride': 1, 'pace': 'rate',
+    'pace_overlap_fall': None}`` (each value read as YAML, as params.yaml would give it)."""
+    out: dict[str, Any] = {}
     for item in text.split(","):
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
             raise SystemExit(f"--variant {text!r}: expected comma-separated key=value items, found {item!r}")
-        value = value.strip()
         try:
-            out[key.strip()] = int(value) if value.lstrip("-").isdigit() else float(value)
-        except ValueError:
-            out[key.strip()] = value
+            out[key.strip()] = yaml.safe_load(value.strip())
+        except yaml.YAMLError as err:
+            raise SystemExit(f"--variant {text!r}: {key.strip()}: {value!r} is not YAML ({err})") from err
     return out
 
 
