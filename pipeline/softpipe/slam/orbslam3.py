@@ -41,7 +41,8 @@ vocabulary (docs/slam-backends.md has the measurements), and what fixes it:
   fed as fast as it tracks on two shared cores, local mapping rarely is. ``pace: rate`` feeds
   ``pace_fps`` (20) frames a second at most, as ORB-SLAM3's own example programs pace frames at the
   camera rate; ``pace: mapper`` (the default) as well, and each frame sooner once ORB-SLAM3's own
-  threads are idle (softpipe.slam.pacing), where the tracker has no reason to wait.
+  threads are idle (softpipe.slam.pacing), where the tracker has no reason to wait, or while they
+  map a keyframe if the tracker still holds its points (``pace_overlap``, ``pace_overlap_fall``).
 """
 
 from __future__ import annotations
