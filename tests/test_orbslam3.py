@@ -178,11 +178,13 @@ def test_bad_params(params: dict[str, object], error: type[Exception], match: st
         O.OrbSlam3Backend().run([], intrinsics(320, 240), params)
 
 
-def test_pace_overlap_auto_checks_the_fall_of_points_without_a_map_video_only() -> None:
+def test_pace_overlap_auto_is_on_with_a_map_video_and_checks_the_fall_without_one() -> None:
     assert O.DEFAULTS["pace_overlap"] == "auto" and O.DEFAULTS["pace_overlap_fall"] == "auto"
     auto = {"pace_overlap": "auto", "pace_overlap_fall": "auto"}
     assert O.pace_overlap({**auto, "map_video": "/x/tip_map.mp4"}) == (O.OVERLAP, None)
-    assert O.pace_overlap({**auto, "map_video": None}) == (O.OVERLAP, O.OVERLAP_FALL_WITHOUT_MAP_VIDEO)
+    assert O.pace_overlap({**auto, "map_video": None}) == (0.0, O.OVERLAP_FALL_WITHOUT_MAP_VIDEO)
+    asked = {"pace_overlap": 0.95, "pace_overlap_fall": "auto", "map_video": None}
+    assert O.pace_overlap(asked) == (0.95, O.OVERLAP_FALL_WITHOUT_MAP_VIDEO)
     assert O.pace_overlap({"pace_overlap": 0.8, "pace_overlap_fall": None, "map_video": None}) == (0.8, None)
     assert O.pace_overlap({"pace_overlap": 0, "pace_overlap_fall": 0.1, "map_video": "m.mp4"}) == (0.0, 0.1)
     with pytest.raises(ArgumentError, match=r"pace_overlap: found 'yes'; expected 0..1 \(0: off\) or 'auto'"):

@@ -102,7 +102,7 @@ DEFAULTS: dict[str, Any] = {
     "pace_fps": 20.0,
     # "mapper" only: feed a frame at once while local mapping works when the last frame tracked at
     # least this share of the map points of the frame it maps (0: every frame waits for it; see
-    # softpipe.slam.pacing.MapperPacer). "auto": OVERLAP.
+    # softpipe.slam.pacing.MapperPacer). "auto": OVERLAP with a map video, 0 without.
     "pace_overlap": "auto",
     # ... but not after a frame that tracked more than this fraction fewer points than the one
     # before it (null: not checked). "auto": not checked with a map video,
@@ -135,21 +135,24 @@ DEFAULTS: dict[str, Any] = {
     "map_video": None,
 }
 
-#: ``pace_overlap: auto``. Measured on the 63 paper-sim trials (docs/results.md, "Frames fed while
-#: ORB-SLAM3 maps"). With map videos: tracked >= 95 % in 60 against 62 with every frame waiting,
-#: projected e_t mean 0.09 % against 0.17, the estimate stage 27 % faster.
+#: ``pace_overlap: auto`` with a map video (without one: 0, every frame waits). Measured on the 63
+#: paper-sim trials (docs/results.md, "Frames fed while ORB-SLAM3 maps"). With map videos: tracked
+#: >= 95 % in 60 against 62 with every frame waiting, projected e_t mean 0.09 % against 0.17, the
+#: estimate stage 27 % faster. Without map videos, with the fall check below, two runs gave e_t mean
+#: 0.19 and 0.25 % (one cell worse than Table II in the second) against 0.18 and 0.19 % waiting
+#: (9 of 9 cells in both): there the overlap stays off unless asked for.
 OVERLAP = 0.95
 #: ``pace_overlap_fall: auto`` without a map video. Without map videos the overlap alone lost
 #: trajectories ORB-SLAM3 tracks fully when every frame waits (e_t mean 0.26 against 0.19 %, 3
-#: trials above 1 %): on a fast bend the tracked points fall every frame. Not overlapping after a
-#: frame that tracked 3 % fewer points than the one before: e_t mean 0.19 %, median 0.11 against 0.13,
-#: tracked >= 95 % in 52 % against 51 %. With a map video it is not checked (the figures above).
+#: trials above 1 %): on a fast bend the tracked points fall every frame. With this check those
+#: trials were tracked again (figures above). With a map video it is not checked.
 OVERLAP_FALL_WITHOUT_MAP_VIDEO = 0.03
 
 
 def pace_overlap(p: Mapping[str, Any]) -> tuple[float, float | None]:
     """The pacer's overlap and fall check for checked params ``p``, with "auto" resolved."""
-    overlap = OVERLAP if p["pace_overlap"] == "auto" else float(p["pace_overlap"])
+    value = p["pace_overlap"]
+    overlap = (OVERLAP if p["map_video"] else 0.0) if value == "auto" else float(value)
     fall = p["pace_overlap_fall"]
     if fall == "auto":
         return overlap, None if p["map_video"] else OVERLAP_FALL_WITHOUT_MAP_VIDEO
