@@ -313,9 +313,12 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
         )
     if not float(p["pace_fps"]) >= 0.0:
         raise ArgumentError(f"estimate.orbslam3.pace_fps: found {p['pace_fps']}; expected a number >= 0")
-    for key, off in (("pace_overlap", "0: off"), ("pace_overlap_fall", "null: not checked")):
+    for key, words, off in (
+        ("pace_overlap", ("auto",), "0: off"),
+        ("pace_overlap_fall", ("auto", None), "null: not checked"),
+    ):
         value = p[key]
-        if value == "auto" or (value is None and key == "pace_overlap_fall"):
+        if value in words:
             continue
         if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0):
             raise ArgumentError(f"estimate.orbslam3.{key}: found {value!r}; expected 0..1 ({off}) or 'auto'")
