@@ -10,7 +10,9 @@ Writes a Motive 1.23 CSV (5 rigid bodies, quaternions, millimetres, 2 % occlusio
 - ``compare`` (with ``--compare FILE``): ``read_motive_csv`` of another copy of the module, e.g. an
   older revision (``git show REV:pipeline/softpipe/sources/motive.py > old.py``).
 
-Prints one JSON object: rows, bytes, best and median wall time, CPU time over all threads (less
+Prints one JSON object: rows, bytes, best, first and median wall time (the reader's first read is
+the process's first), the reads of ``--fresh`` new interpreters (one read each: what ``softpipe
+ingest`` pays), CPU time over all threads (less
 sensitive than wall time to other load on the machine), rows/s and rows per CPU-second for each,
 the reader's share of the floor, the 1,000,000 rows/s target, and the load averages before and
 after. Usage: ``python benchmarks/bench_mocap.py [--rows N] [--repeat K] [--compare FILE]``.
@@ -23,6 +25,7 @@ import importlib.util
 import json
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -97,10 +100,40 @@ def load_reader(module_file: Path) -> Callable[[Path], MocapData]:
     return reader
 
 
+#: Run in a fresh interpreter: one read of argv[1] by read_motive_csv (of argv[2] when given), its seconds.
+_FRESH_READ = """
+import sys, time
+from pathlib import Path
+if len(sys.argv) > 2:
+    sys.path.insert(0, {bench_dir!r})
+    from bench_mocap import load_reader
+    read = load_reader(Path(sys.argv[2]))
+else:
+    from softpipe.sources.motive import read_motive_csv as read
+t0 = time.perf_counter()
+read(Path(sys.argv[1]))
+print(time.perf_counter() - t0)
+"""
+
+
+def fresh_reads(path: Path, count: int, module_file: Path | None = None) -> list[float]:
+    """Seconds of one read in each of ``count`` fresh interpreters: what ``softpipe ingest`` pays."""
+    code = _FRESH_READ.format(bench_dir=str(Path(__file__).resolve().parent))
+    extra = [] if module_file is None else [str(module_file)]
+    times = []
+    for _ in range(count):
+        out = subprocess.run(
+            [sys.executable, "-c", code, str(path), *extra], check=True, capture_output=True, text=True
+        )
+        times.append(round(float(out.stdout.strip().splitlines()[-1]), 4))
+    return times
+
+
 def summary(rows: int, size: int, wall: list[float], cpu: list[float]) -> dict[str, float]:
     best = min(wall)
     return {
         "best_s": round(best, 4),
+        "first_s": round(wall[0], 4),
         "median_s": round(statistics.median(wall), 4),
         "rows_per_s": round(rows / best),
         "mb_per_s": round(size / best / 1e6, 1),
@@ -114,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rows", type=int, default=400_000)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--compare", type=Path, default=None, help="another motive.py to time alongside")
+    ap.add_argument("--fresh", type=int, default=3, help="reads in fresh interpreters (one each)")
     args = ap.parse_args(argv)
     load_before = [round(x, 2) for x in os.getloadavg()]
     with tempfile.TemporaryDirectory() as tmp:
@@ -121,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         write_motive_csv(path, make_bodies(args.rows), rate_hz=240.0, length_unit="mm")
         write_s = time.perf_counter() - t0
+        with path.open("rb") as fh:  # written back before the reads: no writeback beside them
+            os.fsync(fh.fileno())
         size = path.stat().st_size
         runs: dict[str, Callable[[], object]] = {
             "reader": lambda: read_motive_csv(path),
@@ -138,10 +174,16 @@ def main(argv: list[str] | None = None) -> int:
                 wall[key].append(time.perf_counter() - t0)
                 cpu[key].append(time.process_time() - c0)
                 del result
+        fresh = {"reader": fresh_reads(path, args.fresh)}
+        if args.compare is not None:
+            fresh["compare"] = fresh_reads(path, args.fresh, args.compare)
         data = read_motive_csv(path)
         if len(data.bodies) != 5 or len(data.bodies["body1"]) != args.rows:
             raise RuntimeError(f"read back {len(data.bodies)} bodies / {len(data.bodies['body1'])} rows")
     stats = {key: summary(args.rows, size, wall[key], cpu[key]) for key in runs}
+    for key, times in fresh.items():
+        stats[key]["fresh_s"] = times
+        stats[key]["fresh_median_s"] = round(statistics.median(times), 4) if times else None
     reader = stats["reader"]
     out: dict[str, object] = {
         "benchmark": "read_motive_csv",

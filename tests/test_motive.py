@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from softpipe.errors import ArgumentError, MotiveCSVError
 from softpipe.geometry import rotation_angle
-from softpipe.sources.mocap import BodyTrack, MarkerTrack, mocap_table
+from softpipe.sources.mocap import BodyTrack, MarkerTrack, MocapData, mocap_table
 from softpipe.sources.motive import EULER_ORDERS, parse_start_time, read_motive_csv, write_motive_csv
 from softpipe.sources.tables import MOCAP, read_table, write_table
 
@@ -231,17 +231,14 @@ def rechunked(table: pa.Table, aligned: bool) -> pa.Table:
     return pa.table(columns, names=table.column_names)
 
 
-@pytest.mark.parametrize("check_rows", [None, 10])
 @pytest.mark.parametrize("aligned", [True, False])
 @pytest.mark.parametrize("rotation_type", ["Quaternion", "ZYX"])
 def test_row_blocks_match_an_independent_reading(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rotation_type: str, aligned: bool, check_rows: int | None
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rotation_type: str, aligned: bool
 ) -> None:
-    """7-row chunks checked all at once (None) or in runs of >= 10 rows (two chunks at a time)."""
+    """Columns cut into 7-row chunks (aligned) or into chunks of other lengths per column."""
     from softpipe.sources import motive
 
-    if check_rows is not None:
-        monkeypatch.setattr(motive, "_CHECK_ROWS", check_rows)
     bodies = {"a": make_body("a", seed=3), "b": make_body("b", seed=4)}
     path = write_motive_csv(tmp_path / "t.csv", bodies, length_unit="mm", rotation_type=rotation_type)
     whole = read_motive_csv(path)
@@ -710,3 +707,36 @@ def test_body_track_rejects_bad_input() -> None:
         BodyTrack("b", t, good, kind="skeleton")  # type: ignore[arg-type]
     with pytest.raises(ArgumentError, match=r"position must have shape \(2, 3\)"):
         MarkerTrack("m", t, good)
+
+
+def test_huge_page_advice_is_off_during_a_read_and_restored_after(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """numpy's MADV_HUGEPAGE advice: off while the reader runs, as it was afterwards (also on an error)."""
+    from softpipe.sources import motive
+
+    toggle = getattr(getattr(np, "_core", np).multiarray, "_set_madvise_hugepage", None)
+    if toggle is None:
+        pytest.skip("this numpy has no _set_madvise_hugepage")
+    path = write_motive_csv(tmp_path / "t.csv", {"a": make_body("a", seed=1)}, length_unit="mm")
+    seen: list[bool] = []
+    inner = motive._read_motive_csv
+
+    def spy(p: Path) -> MocapData:
+        state = toggle(False)  # returns the state it replaces
+        toggle(state)
+        seen.append(state)
+        return inner(p)
+
+    monkeypatch.setattr(motive, "_read_motive_csv", spy)
+    before = toggle(True)
+    try:
+        read_motive_csv(path)
+        assert seen == [False]
+        assert toggle(True) is True
+        with pytest.raises(MotiveCSVError, match="file not found"):
+            read_motive_csv(tmp_path / "missing.csv")
+        assert seen == [False, False]
+        assert toggle(True) is True
+    finally:
+        toggle(before)

@@ -21,12 +21,13 @@ convention checked against a real export: Motive's ``XYZ`` is the intrinsic rota
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import math
 import re
 import warnings as pywarnings
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -34,6 +35,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
@@ -309,6 +311,20 @@ def _locate_line(
     return None
 
 
+def _memory_pool() -> pa.MemoryPool:
+    """The pool for the parsed block: jemalloc where pyarrow has it, else the system allocator.
+
+    Not pyarrow's default (mimalloc in its Linux wheels): in a fresh process, as ``softpipe
+    ingest`` runs, the first parse of the 165 MB benchmark file took 0.35-1.12 s with mimalloc
+    (median of 8 fresh processes 0.72 s) against 0.36-0.43 s with jemalloc and 0.35-0.42 s with
+    the system allocator; warm, all three take 0.33 s.
+    """
+    try:
+        return pa.jemalloc_memory_pool()
+    except NotImplementedError:
+        return pa.system_memory_pool()
+
+
 def _read_block(
     path: Path,
     offset: int,
@@ -362,7 +378,11 @@ def _read_block(
             source.seek(offset)
             try:
                 table = pacsv.read_csv(
-                    source, read_options=read_opts, parse_options=parse_opts, convert_options=conv_opts
+                    source,
+                    read_options=read_opts,
+                    parse_options=parse_opts,
+                    convert_options=conv_opts,
+                    memory_pool=_memory_pool(),
                 )
             except pa.ArrowInvalid as err:
                 failure = str(err)
@@ -406,18 +426,45 @@ def _all_finite(columns: list[NDArray[np.float64]]) -> NDArray[np.bool_]:
     return ok
 
 
-def _chunk_values(chunk: pa.Array) -> tuple[NDArray[np.float64], NDArray[np.bool_] | None]:
-    """A zero-copy view of a float64 chunk's values and its validity (None when it has no nulls).
+def _fill(out: NDArray[np.float64], column: pa.ChunkedArray, scale: float | None = None) -> None:
+    """Copy a float64 column's values into ``out`` (N,), times ``scale`` when given.
 
-    The values under null slots are whatever the buffer holds: callers mask them with the validity.
+    The values under empty cells are whatever pyarrow's buffers hold: callers mask them. Copying
+    from zero-copy views of each chunk's buffer writes every value once; ``to_numpy`` would first
+    build a NaN-filled array of its own.
     """
-    n, off = len(chunk), chunk.offset
-    bitmap, data = chunk.buffers()
-    values = np.frombuffer(data, dtype=np.float64, count=n, offset=off * 8)
-    if chunk.null_count == 0:
-        return values, None
-    bits = np.unpackbits(np.frombuffer(bitmap, dtype=np.uint8), count=off + n, bitorder="little")
-    return values, bits[off:].view(np.bool_)
+    lo = 0
+    for chunk in column.chunks:
+        m = len(chunk)
+        values = np.frombuffer(chunk.buffers()[1], dtype=np.float64, count=m, offset=chunk.offset * 8)
+        if scale is None:
+            out[lo : lo + m] = values
+        else:
+            np.multiply(values, scale, out=out[lo : lo + m])
+        lo += m
+
+
+def _filled_rows(columns: list[pa.ChunkedArray]) -> tuple[NDArray[np.bool_] | None, int]:
+    """Rows with every cell of ``columns`` filled (None: all of them), and rows with some but not all.
+
+    Computed on pyarrow's validity bitmaps (eight rows a byte) rather than on unpacked masks.
+    """
+    with_nulls = [col for col in columns if col.null_count]
+    if not with_nulls:
+        return None, 0
+    valid = [col.is_valid() for col in with_nulls]
+    every = valid[0]
+    for v in valid[1:]:
+        every = pc.and_(every, v)
+    filled = int(pc.sum(every).as_py() or 0)
+    if len(with_nulls) < len(columns):  # a column without empty cells fills every row
+        partial = len(every) - filled
+    else:
+        some = valid[0]
+        for v in valid[1:]:
+            some = pc.or_(some, v)
+        partial = int(pc.sum(some).as_py() or 0) - filled
+    return np.asarray(every.to_numpy(zero_copy_only=False), dtype=np.bool_), partial
 
 
 class _PoseBlock(NamedTuple):
@@ -428,110 +475,58 @@ class _PoseBlock(NamedTuple):
     bad_norm: float  # |q| of that row (NaN when a cell is not finite)
 
 
-#: Rows checked and normalised at a time (a few MB of pose block: cache-sized, and few enough calls).
-_CHECK_ROWS = 32768
-
-
 def _rigid_pose(table: pa.Table, asset: _Asset, rotation_type: str, scale: float) -> _PoseBlock:
     """The pose block of one rigid body, with what is needed to report its bad rows.
 
     Positions are scaled to metres; quaternions are divided by ``+-|q|`` (unit length, ``qw >= 0``)
     after |q| is checked to be within 1e-3 of 1; rows with an empty pose cell are NaN. For Euler
-    exports the rotation part is NaN here and left to the caller. The values are copied chunk by
-    chunk from views of pyarrow's buffers, then checked and normalised in runs of about
-    ``_CHECK_ROWS`` rows (no library call does this): converting each column to a NaN-filled array
-    and then testing it for NaN streams every value through memory twice more, and checking each
-    of pyarrow's chunks (a few thousand rows) on its own spent most of the time in call overhead.
+    exports the rotation part is NaN here and left to the caller.
+
+    The block is built as the transpose of a (7, N) array, one contiguous row per quantity: each
+    column of the file is then one sequential copy, and the check and normalisation run on whole
+    contiguous rows (an (N, 7) row-major block needs strided writes and row-wise reductions: about
+    twice the time on the benchmark file). Row-wise checks of this kind are no library call.
     """
     quaternion = rotation_type == "Quaternion"
     names = [f"c{asset.columns[('Position', ax)]}" for ax in "XYZ"]
     names += [f"c{asset.columns[('Rotation', ax)]}" for ax in ("WXYZ" if quaternion else rotation_type)]
     columns = [table.column(name) for name in names]
-    if len({tuple(len(c) for c in col.chunks) for col in columns}) != 1:
-        columns = [pa.chunked_array([col.combine_chunks()]) for col in columns]
     n = table.num_rows
-    pose = np.empty((n, 7))
-    present = np.ones(n, dtype=np.bool_)
-    partial = 0
-    bad: list[tuple[int, float]] = []
-    lo = seg = 0
-    any_empty = False  # an empty cell in the current run of rows
-    n_chunks = columns[0].num_chunks
-    for k in range(n_chunks):
-        pieces = [_chunk_values(col.chunk(k)) for col in columns]
-        hi = lo + len(pieces[0][0])
-        block = pose[lo:hi]
-        for c, (values, _) in enumerate(pieces[:3]):
-            np.multiply(values, scale, out=block[:, c])
-        # Euler angles go through columns 3-5 to be checked with the positions, then are blanked.
-        for c, (values, _) in enumerate(pieces[3:], start=3):
-            block[:, c] = values
-        if not quaternion:
-            block[:, 6] = 0.0
-        masks = [ok for _, ok in pieces if ok is not None]
-        if masks:
-            any_empty = True
-            here = present[lo:hi]
-            for ok in masks:
-                here &= ok
-            if len(masks) == len(pieces):
-                any_cell = masks[0].copy()
-                for ok in masks[1:]:
-                    any_cell |= ok
-                partial += int(np.count_nonzero(any_cell & ~here))
-            else:  # a column without empty cells fills every row
-                partial += int(np.count_nonzero(~here))
-        lo = hi
-        if lo - seg >= _CHECK_ROWS or k == n_chunks - 1:
-            if not bad:
-                bad = _check_rows(pose[seg:lo], present[seg:lo], quaternion, seg)
-            elif quaternion:
-                _check_rows(pose[seg:lo], present[seg:lo], quaternion, seg)  # normalise only
-            if any_empty:
-                pose[seg:lo][~present[seg:lo]] = np.nan
-            if not quaternion:
-                pose[seg:lo, 3:] = np.nan
-            seg, any_empty = lo, False
-    bad_row, bad_norm = bad[0] if bad else (None, math.nan)
-    return _PoseBlock(pose, present, partial, bad_row, bad_norm)
-
-
-def _check_rows(
-    block: NDArray[np.float64], here: NDArray[np.bool_], quaternion: bool, offset: int
-) -> list[tuple[int, float]]:
-    """Normalise the quaternions of ``block`` (m, 7) in place and find its first bad present row.
-
-    Returns ``[(offset + row, |q| or NaN)]`` for the first row in ``here`` with a non-unit
-    quaternion or a non-finite cell, or ``[]``. The values under empty cells are whatever the
-    buffers hold: only rows in ``here`` count.
-    """
-    m = len(block)
-    # The sum of the block is finite when no cell is inf or NaN: only then can the row-wise test
-    # be skipped. Otherwise each row's sum times 0 is NaN exactly where one of its cells is.
+    rows = np.empty((7, n))
+    for c, column in enumerate(columns):
+        _fill(rows[c], column, scale if c < 3 else None)
+    if not quaternion:
+        rows[6] = 0.0  # Euler angles are checked in rows 3-5 with the positions, then blanked
+    present, partial = _filled_rows(columns)
+    if present is None:
+        present = np.ones(n, dtype=np.bool_)
+    else:
+        rows[:, ~present] = np.nan
     with np.errstate(invalid="ignore", over="ignore"):
-        nonfinite = (
-            None if math.isfinite(float(np.add.reduce(block, axis=None))) else np.einsum("ij->i", block) * 0.0
-        )
+        # NaN exactly where a cell of the row is inf or NaN (or the row is empty), else 0.
+        nonfinite = np.add.reduce(rows, axis=0)
+        nonfinite *= 0.0
     if quaternion:
-        quat = block[:, 3:]
-        check = np.einsum("ij,ij->i", quat, quat)
+        quat = rows[3:]
+        check = np.einsum("ij,ij->j", quat, quat)
         np.sqrt(check, out=check)
-        np.copysign(check, quat[:, 0], out=check)  # divide by -|q| where qw < 0: qw >= 0 afterwards
-        with np.errstate(invalid="ignore", divide="ignore"):  # empty cells: blanked by the caller
-            np.divide(quat, check[:, None], out=quat)
+        np.copysign(check, quat[0], out=check)  # divide by -|q| where qw < 0: qw >= 0 afterwards
+        with np.errstate(invalid="ignore", divide="ignore"):  # empty rows are NaN already
+            np.divide(quat, check, out=quat)
         np.abs(check, out=check)
         check -= 1.0  # |q| - 1
-    else:
-        check = np.zeros(m)
-    if nonfinite is not None:
         check += nonfinite
+    else:
+        rows[3:] = np.nan
+        check = nonfinite
     with np.errstate(invalid="ignore"):
         off = ~(np.abs(check) <= 1e-3)  # also True where check is NaN
-    off &= here
-    if not np.any(off):
-        return []
-    i = int(np.flatnonzero(off)[0])
-    return [(offset + i, float(check[i] + 1.0) if quaternion else math.nan)]
+    off &= present
+    bad_row, bad_norm = None, math.nan
+    if np.any(off):
+        bad_row = int(np.flatnonzero(off)[0])
+        bad_norm = float(check[bad_row] + 1.0) if quaternion else math.nan
+    return _PoseBlock(rows.T, present, partial, bad_row, bad_norm)
 
 
 def _infer_unit_from_table(
@@ -606,6 +601,27 @@ def _body_prefix(name: str, kind: str, rigid_names: set[str]) -> str | None:
     return None
 
 
+@contextlib.contextmanager
+def _no_hugepage_advice() -> Iterator[None]:
+    """numpy's MADV_HUGEPAGE advice for new arrays off inside the block (restored after it).
+
+    With the advice, the kernel compacts memory to find 2 MiB pages when a large new array is
+    first written (transparent huge pages in ``madvise`` mode, the usual default): on this 2-core
+    machine the first read of a 400,000-row file took 1.6-2.3 s against 0.56 s without it, and
+    later reads no less. numpy offers no public switch within a process (only the
+    ``NUMPY_MADVISE_HUGEPAGE`` variable at import), hence its private one, where it exists.
+    """
+    toggle = getattr(getattr(np, "_core", np).multiarray, "_set_madvise_hugepage", None)
+    if toggle is None:
+        yield
+        return
+    before = toggle(False)
+    try:
+        yield
+    finally:
+        toggle(before)
+
+
 def read_motive_csv(path: Path | str) -> MocapData:
     """Read a Motive 1.2x "Export Tracking Data" CSV into SI units.
 
@@ -617,7 +633,11 @@ def read_motive_csv(path: Path | str) -> MocapData:
     anything that is not a readable 1.2x export, including legacy row-typed 1.1 exports and
     exports with nothing to track.
     """
-    path = Path(path)
+    with _no_hugepage_advice():
+        return _read_motive_csv(Path(path))
+
+
+def _read_motive_csv(path: Path) -> MocapData:
     if not path.is_file():
         raise _err(path, "", "file not found; expected a Motive CSV export")
     rows, row_end, offsets, encoding, head_bytes = _read_head(path)
