@@ -111,6 +111,47 @@ def test_children_come_from_a_fork_server_with_the_work_imported_and_nothing_of_
     assert "softpipe.stages.workers" in PRELOAD
 
 
+_MAIN_SCRIPT = """
+import json, os, sys
+sys.path.insert(0, {root!r})
+if __name__ == "__mp_main__":  # imported by multiprocessing, not run
+    with open({log!r}, "a") as fh:
+        fh.write(f"{{os.getpid()}}\\n")
+from softpipe.stages import workers
+from tests._children import modules_child
+
+if __name__ == "__main__":
+    answers = []
+    for _ in range(3):
+        child, receive = workers.start_child(modules_child, ())
+        answers.append(receive.recv()[1][:2])
+        child.join()
+    print(json.dumps({{"answers": answers, "env": os.environ.get("SOFTPIPE_FORKSERVER_MAIN")}}))
+"""
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="the fork server is measured where CI runs it")
+def test_the_fork_server_imports_the_main_script_once_for_all_its_children(tmp_path: Path) -> None:
+    """A parent run as a script: the script is imported once, by the fork server, not by each
+    child (each of which would otherwise run it again before its work starts)."""
+    import json
+    import subprocess
+
+    log = tmp_path / "imported_by.txt"
+    script = tmp_path / "main_script.py"
+    root = str(Path(__file__).resolve().parents[1])
+    script.write_text(_MAIN_SCRIPT.format(root=root, log=str(log)))
+    env = {k: v for k, v in os.environ.items() if k != "SOFTPIPE_FORKSERVER_MAIN"}
+    out = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=True, env=env
+    )
+    doc = json.loads(out.stdout.strip().splitlines()[-1])
+    servers = {ppid for _, ppid in doc["answers"]}
+    assert len(servers) == 1 and len({pid for pid, _ in doc["answers"]}) == 3
+    assert log.read_text().split() == [str(servers.pop())]  # the server, once; no child
+    assert doc["env"] is None  # the parent's environment is as it was
+
+
 def test_a_fork_server_that_cannot_start_gives_way_to_spawn(monkeypatch: pytest.MonkeyPatch) -> None:
     """No Unix socket for the fork server (a sandbox): the child is spawned instead, and works."""
     import multiprocessing

@@ -53,6 +53,63 @@ def context() -> Any:
     return ctx
 
 
+#: The parent's main script, for the fork server to import once (see :func:`_import_parent_main`).
+MAIN_ENV = "SOFTPIPE_FORKSERVER_MAIN"
+
+
+@contextlib.contextmanager
+def _main_for_fork_server(ctx: Any) -> Iterator[None]:
+    """While a child starts from ``ctx``: the parent's main script named in :data:`MAIN_ENV`.
+
+    A fork server started in the meantime inherits it and imports the script once (its
+    ``'__main__'`` preload); a running server has it already and ignores it.
+    """
+    path = None
+    if ctx.get_start_method() == "forkserver":
+        from multiprocessing import spawn
+
+        path = spawn.get_preparation_data("softpipe").get("init_main_from_path")
+    if not path:  # run as a module (-m) or interactively: children do not import it again
+        yield
+        return
+    before = os.environ.get(MAIN_ENV)
+    os.environ[MAIN_ENV] = path
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(MAIN_ENV, None)
+        else:
+            os.environ[MAIN_ENV] = before
+
+
+def _import_parent_main() -> None:
+    """In the fork server, as it preloads this module: import the parent's main script once.
+
+    Every child of a fork server whose ``__main__`` has no file runs the parent's main script
+    again (multiprocessing's ``_fixup_main_from_path``) before its work starts: for the
+    ``softpipe`` command, that imports the CLI and everything it imports, 0.3-0.4 s a child on a
+    2-core machine (a SLAM child and an odometry child per camera). Preloading ``'__main__'``,
+    which is meant to do it once in the server, is dead code before CPython's fix for gh-126631 /
+    gh-137996 (the server is never told the path): this does what that preload does, on any
+    version, and nothing where the server has imported the script already.
+    """
+    path = os.environ.get(MAIN_ENV)
+    main = sys.modules.get("__main__")
+    if not path or "multiprocessing.forkserver" not in sys.modules or getattr(main, "__file__", None):
+        return
+    from multiprocessing import process, spawn
+
+    current = process.current_process()
+    current._inheriting = True  # type: ignore[attr-defined]  # as forkserver.main sets it
+    try:
+        spawn.import_main_path(path)
+    except Exception as err:  # the children then import it themselves, as without this
+        print(f"softpipe: the fork server could not import {path}: {err}", file=sys.stderr)
+    finally:
+        del current._inheriting  # type: ignore[attr-defined]
+
+
 def counter() -> Any:
     """A shared int64 (``.value``) to hand a child at its start: the SLAM heartbeat's frame count."""
     return multiprocessing.Value("q", 0, lock=False)
@@ -72,7 +129,8 @@ def start_child(target: Callable[[Any, tuple[Any, ...]], None], args: tuple[Any,
         receive, send = ctx.Pipe(duplex=False)
         child = ctx.Process(target=target, args=(send, args), daemon=True)
         try:
-            child.start()
+            with _main_for_fork_server(ctx):
+                child.start()
         except OSError as err:
             receive.close()
             send.close()
@@ -199,3 +257,6 @@ def odometry_child(conn: Any, args: tuple[Any, ...]) -> None:
         return relative, info
 
     send_result(conn, work)
+
+
+_import_parent_main()
