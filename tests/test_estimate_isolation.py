@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from softpipe.errors import SlamError
@@ -187,3 +188,30 @@ def test_a_fork_server_that_cannot_start_gives_way_to_spawn(monkeypatch: pytest.
     monkeypatch.setattr(workers, "context", NothingStarts)
     with pytest.raises(SlamError, match=r"could not start a child process \(spawn: AF_UNIX socket"):
         _run(answering_child)
+
+
+def _poses_along(p: np.ndarray) -> np.ndarray:
+    T = np.tile(np.eye(4), (len(p), 1, 1))
+    T[:, :3, 3] = p
+    return T
+
+
+def test_translation_glitches_need_a_spike_and_a_translation_the_kinematics_cannot_fit() -> None:
+    from softpipe.stages.estimate import _translation_glitches
+
+    rng = np.random.default_rng(0)
+    a = np.linspace(0.0, 3.0, 80)  # a tight arc (0.04 rad a frame) with 1 % jitter
+    p = np.column_stack([np.cos(a), np.sin(a), np.zeros_like(a)]) * 0.2 + rng.normal(0, 8e-5, (80, 3))
+    f_t = np.abs(rng.normal(1e-4, 3e-5, 80))
+    assert not _translation_glitches(_poses_along(p), f_t).any()
+    still = rng.normal(0, 1e-4, (80, 3))  # standing still: jitter only
+    assert not _translation_glitches(_poses_along(still), f_t).any()
+    spiked = p.copy()
+    spiked[40] += [0.03, -0.02, 0.05]
+    assert not _translation_glitches(_poses_along(spiked), f_t).any()  # the kinematics fit it well
+    bad = f_t.copy()
+    bad[40] = 50 * np.median(f_t)
+    assert np.flatnonzero(_translation_glitches(_poses_along(spiked), bad)).tolist() == [40]
+    T = _poses_along(spiked)
+    T[41, :3, 3] = np.nan  # a neighbour without translation: not judged
+    assert not _translation_glitches(T, bad).any()

@@ -259,6 +259,46 @@ def test_frames_missing_from_slam_are_bridged_by_rotation_odometry(
     assert (shape.loc[cut, "dl"] == 0.0).all()
 
 
+@pytest.mark.parametrize("reject", [True, False])
+def test_a_one_frame_translation_glitch_is_fitted_on_rotation(
+    tiny_raw: Path, tmp_path: Path, reject: bool
+) -> None:
+    """Truth poses with one frame's position thrown 9 cm off (a tracking glitch, as ORB-SLAM3 gives
+    on a frame it tracks with few points): that frame is fitted on its rotation, the rest as before."""
+    from softpipe.sources.trajectory import Trajectory, write_tum
+    from softpipe.stages.estimate import EstimateParams, run_estimate
+    from softpipe.stages.ingest import IngestParams, run_ingest
+
+    interim = tmp_path / "interim"
+    run_ingest(tiny_raw / "tiny", IngestParams(), interim)
+    frames = pd.read_parquet(interim / "frames.parquet").sort_values("frame")
+    truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
+    T = transform_from_pose7(truth[POSE].to_numpy())
+    glitch = int(np.flatnonzero(truth["frame"].to_numpy() == 60)[0])
+    T[glitch, :3, 3] += [0.05, -0.04, -0.06]
+    tum = tmp_path / "tip.tum"
+    write_tum(tum, Trajectory(frames["t_camera_ns"].to_numpy()[truth["frame"].to_numpy()], T))
+    processed = tmp_path / "processed"
+    params = EstimateParams(backend="replay", replay={"tip": str(tum)}, reject_translation_glitches=reject)
+    res = run_estimate(interim, params, processed)
+    doc = json.loads((processed / "estimate.json").read_text())
+    shape = pd.read_parquet(processed / "shape.parquet").set_index("frame")
+    q_true = pd.read_parquet(tiny_raw / "tiny" / "truth" / "q.parquet").set_index("frame")
+    q = q_true.loc[shape.index]
+    bend = np.hypot(shape["dx"] - q["dx"], shape["dy"] - q["dy"])
+    stretch = (shape["dl"] - q["dl"]).abs()
+    # the other frames as without the glitch; the bending follows from the rotation either way
+    assert bend.max() < 1e-3 and stretch.drop(index=60).max() < 1e-3
+    if not reject:
+        assert doc["cameras"]["tip"]["translation_rejected_frames"] == []
+        assert stretch[60] > 0.03  # the 9 cm went into the elongation of the 11 cm segment
+        return
+    assert doc["cameras"]["tip"]["translation_rejected_frames"] == [60]
+    assert shape.loc[60, "dl"] == 0.0  # not measured on that frame: 2.75 mm off the truth
+    assert stretch[60] < 0.003
+    assert any("1 tracked frame(s) (60) fitted on rotation only" in w for w in res.warnings)
+
+
 def test_rotation_odometry_run_alongside_gives_the_same_rotations(tiny_raw: Path, tmp_path: Path) -> None:
     """The odometry's child process (nice 19, started beside SLAM) against the same call in-process."""
     from softpipe.geometry import rotation_angle

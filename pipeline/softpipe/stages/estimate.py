@@ -83,6 +83,12 @@ class EstimateParams(BaseModel):
         description="motion-model poses (ORB-SLAM3 RECENTLY_LOST) kept for at most this many frames "
         "after tracking was lost; later ones are treated as untracked",
     )
+    reject_translation_glitches: bool = Field(
+        True,
+        description="fit on rotation only the frames whose SLAM position jumps away from both neighbours "
+        "and whose translation the PCC model fits far worse than the trial's others (a one-frame "
+        "tracking glitch); false: every tracked frame's translation is used",
+    )
     use_map_video: bool = Field(
         True,
         description="orbslam3: feed a camera's map_video (trial.yaml) before its trial video, so that the "
@@ -558,6 +564,46 @@ def _pose_frame(prefix: str, T: FloatArray) -> dict[str, FloatArray]:
 RETRY_LAMBDA_R = 0.4
 
 
+#: A frame's position is a spike when it lies further than this many times the distance between
+#: its two neighbours (or the trial's median such distance, when larger) from their midpoint ...
+GLITCH_SPIKE = 4.0
+#: ... and a glitch when, besides, the translation residual of its segment's projection is above
+#: this many times the trial's median. On the ORB-SLAM3 runs of 60 studies (158,000 tracked frames)
+#: both held for 42 of the 165 frames whose SLAM position error was above 0.1 m and five times that
+#: of their neighbours (projected error of those 42: 48 mm on average) and for 136 of the others
+#: (projected error 1.8 mm: fitting them on rotation changes little).
+GLITCH_TRANSLATION = 10.0
+
+
+def _translation_glitches(T: FloatArray, f_t: FloatArray) -> NDArray[np.bool_]:
+    """bool (N,): frames whose translation is a one-frame excursion the PCC model cannot fit.
+
+    ``T`` (N, 4, 4): one camera's measurements on consecutive frames (NaN translation: rotation
+    only, or none); ``f_t`` (N,): the translation residual of its segment's projection. A frame
+    counts when both neighbours have a translation, its position is a spike (``GLITCH_SPIKE``) and
+    its residual is large (``GLITCH_TRANSLATION``). Scale-free: the thresholds are ratios.
+    """
+    n = len(T)
+    out = np.zeros(n, dtype=bool)
+    if n < 3:
+        return out
+    p = T[:, :3, 3]
+    full: NDArray[np.bool_] = np.all(np.isfinite(p), axis=1)
+    both = full[:-2] & full[1:-1] & full[2:]
+    fitted = np.isfinite(f_t) & full
+    if both.sum() < 3 or fitted.sum() < 3:
+        return out
+    dev = np.linalg.norm(p[1:-1] - 0.5 * (p[:-2] + p[2:]), axis=1)
+    span = np.linalg.norm(p[2:] - p[:-2], axis=1)
+    typical = float(np.median(span[both]))
+    residual = max(GLITCH_TRANSLATION * float(np.median(f_t[fitted])), 1e-12)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        spike = dev > GLITCH_SPIKE * np.maximum(span, typical)
+        large = f_t[1:-1] > residual
+    out[1:-1] = both & spike & large
+    return out
+
+
 def _segment_cost(res: Any, segment: int) -> float:
     """Mean of ``f_t + RETRY_LAMBDA_R f_R`` of one segment over the frames it was fitted on (NaN: none)."""
     f_t = np.asarray(res.f_t)[:, segment]
@@ -893,8 +939,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         )
         timings[f"{'rescale' if reuse else 'slam'}_{cam.name}_s"] = time.perf_counter() - t_cam
 
-    def project_all() -> tuple[Any, NDArray[np.int64], NDArray[np.int64], str]:
-        """PCC projection of every camera's S0 poses over the reference camera's trajectory frames."""
+    def project_all() -> tuple[Any, NDArray[np.int64], NDArray[np.int64], str, dict[str, list[int]]]:
+        """PCC projection of every camera's S0 poses over the reference camera's trajectory frames,
+        and the frames of each camera whose translation was rejected (:func:`_translation_glitches`)."""
         # Projection over the trajectory frames of the reference camera (the first camera's clock).
         t_proj = time.perf_counter()
         ref_cam = spec.cameras[0].name
@@ -916,17 +963,26 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 j = np.where(left_closer, j - 1, j)
             close = np.abs(t_c[j] - t_traj) <= 0.5 * period
             T_meas[close, ci] = T_c[j[close]]
-        try:
-            res = project(T_meas, robot, lambda_R=lambdas, method=params.projection_method)
-        except ProjectionError:
-            raise
+        res = project(T_meas, robot, lambda_R=lambdas, method=params.projection_method)
+        rejected: dict[str, list[int]] = {}
+        if params.reject_translation_glitches:
+            glitch = np.zeros(T_meas.shape[:2], dtype=bool)
+            for ci, cam in enumerate(spec.cameras):
+                glitch[:, ci] = _translation_glitches(
+                    T_meas[:, ci], np.asarray(res.f_t)[:, robot.cameras[ci].segment]
+                )
+                if glitch[:, ci].any():
+                    rejected[cam.name] = [int(f) for f in frames_traj[glitch[:, ci]]]
+            if glitch.any():  # fitted again with those frames on rotation only
+                T_meas[glitch] = _rotation_only(T_meas[glitch][:, :3, :3])
+                res = project(T_meas, robot, lambda_R=lambdas, method=params.projection_method)
         timings["projection_s"] = time.perf_counter() - t_proj
-        return res, frames_traj, t_traj, ref_cam
+        return res, frames_traj, t_traj, ref_cam, rejected
 
     with contextlib.ExitStack() as alongside:  # odometry children still running are stopped
         for ci in order:
             process_camera(ci, {}, alongside)
-    res, frames_traj, t_traj, ref_cam = project_all()
+    res, frames_traj, t_traj, ref_cam, rejected = project_all()
     # Kinematics-aware check of the SLAM run: a camera whose poses the PCC model fits badly (mean
     # projection cost over its segment above kinematic_retry_cost), or whose calibration scale is off
     # the scene depth of its move by more than SCALE_DEPTH_WARN (scale_retry), is tracked once more
@@ -979,7 +1035,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             record["scale_to_depth_retry"] = cam_info[name]["scale_diagnostics"]["scale_to_depth"]
         if keep:
             assert again is not None
-            res, frames_traj, t_traj, ref_cam = again
+            res, frames_traj, t_traj, ref_cam, rejected = again
         else:
             for c, (info_c, rows_c, s0_c, warn_c) in saved_cams.items():
                 cam_info[c], slam_rows[c], s0_poses[c], cam_warnings[c] = info_c, rows_c, s0_c, warn_c
@@ -1009,6 +1065,16 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             f"camera {name}: {'; '.join(why)}; tracked again with {overrides['n_features']} features: "
             f"kept the {'retry' if keep else 'first run'}"
         )
+    for cam in spec.cameras:
+        glitches = rejected.get(cam.name, [])
+        cam_info[cam.name]["translation_rejected_frames"] = glitches
+        if glitches:
+            shown = ", ".join(str(f) for f in glitches[:8]) + (", ..." if len(glitches) > 8 else "")
+            cam_warnings[cam.name].append(
+                f"camera {cam.name}: {len(glitches)} tracked frame(s) ({shown}) fitted on rotation only: "
+                "SLAM put each far from both neighbouring frames, where the PCC model fits its translation "
+                "far worse than the trial's others (a one-frame tracking glitch)"
+            )
     for ci in order:
         warnings.extend(cam_warnings[spec.cameras[ci].name])
 
@@ -1107,6 +1173,11 @@ class _CameraDoc(BaseModel):
     trajectory_start_frame: int
     tie_frame: int = Field(description="frame where the SLAM frame was tied to S0 (t0 when tracked there)")
     frames_total: int
+    translation_rejected_frames: list[int] = Field(
+        default_factory=list,
+        description="trajectory frames whose SLAM translation was rejected as a one-frame glitch and "
+        "fitted on rotation only (estimate.reject_translation_glitches)",
+    )
 
 
 class _EstimateDoc(BaseModel):
