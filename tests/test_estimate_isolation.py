@@ -215,3 +215,18 @@ def test_translation_glitches_need_a_spike_and_a_translation_the_kinematics_cann
     T = _poses_along(spiked)
     T[41, :3, 3] = np.nan  # a neighbour without translation: not judged
     assert not _translation_glitches(T, bad).any()
+
+
+def test_a_glitch_frame_takes_the_pose_halfway_between_its_neighbours() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from softpipe.stages.estimate import _midway_poses
+
+    angles = np.array([0.1, 0.2, 1.5, 0.4, 0.5])
+    T = np.tile(np.eye(4), (5, 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(np.outer(angles, [0.0, 0.0, 1.0])).as_matrix()
+    T[:, :3, 3] = np.column_stack([angles, -angles, 0 * angles])
+    out = _midway_poses(T, np.array([False, False, True, False, False]))
+    assert Rotation.from_matrix(out[2, :3, :3]).as_euler("xyz")[2] == pytest.approx(0.3)
+    np.testing.assert_allclose(out[2, :3, 3], [0.3, -0.3, 0.0])
+    np.testing.assert_array_equal(np.delete(out, 2, axis=0), np.delete(T, 2, axis=0))

@@ -264,7 +264,7 @@ def test_a_one_frame_translation_glitch_is_fitted_on_rotation(
     tiny_raw: Path, tmp_path: Path, reject: bool
 ) -> None:
     """Truth poses with one frame's position thrown 9 cm off (a tracking glitch, as ORB-SLAM3 gives
-    on a frame it tracks with few points): that frame is fitted on its rotation, the rest as before."""
+    on a frame it tracks with few points): that frame is fitted on its neighbours' midway pose."""
     from softpipe.sources.trajectory import Trajectory, write_tum
     from softpipe.stages.estimate import EstimateParams, run_estimate
     from softpipe.stages.ingest import IngestParams, run_ingest
@@ -294,9 +294,8 @@ def test_a_one_frame_translation_glitch_is_fitted_on_rotation(
         assert stretch[60] > 0.03  # the 9 cm went into the elongation of the 11 cm segment
         return
     assert doc["cameras"]["tip"]["translation_rejected_frames"] == [60]
-    assert shape.loc[60, "dl"] == 0.0  # not measured on that frame: 2.75 mm off the truth
-    assert stretch[60] < 0.003
-    assert any("1 tracked frame(s) (60) fitted on rotation only" in w for w in res.warnings)
+    assert stretch[60] < 1e-3  # halfway between frames 59 and 61: the truth's smooth motion
+    assert any("1 tracked frame(s) (60) fitted on the pose halfway" in w for w in res.warnings)
 
 
 def test_rotation_odometry_run_alongside_gives_the_same_rotations(tiny_raw: Path, tmp_path: Path) -> None:

@@ -85,9 +85,9 @@ class EstimateParams(BaseModel):
     )
     reject_translation_glitches: bool = Field(
         True,
-        description="fit on rotation only the frames whose SLAM position jumps away from both neighbours "
-        "and whose translation the PCC model fits far worse than the trial's others (a one-frame "
-        "tracking glitch); false: every tracked frame's translation is used",
+        description="a tracked frame whose SLAM position jumps away from both neighbours and whose "
+        "translation the PCC model fits far worse than the trial's others (a one-frame tracking glitch) "
+        "is fitted on the pose halfway between its neighbours'; false: every tracked pose is used as is",
     )
     use_map_video: bool = Field(
         True,
@@ -604,6 +604,22 @@ def _translation_glitches(T: FloatArray, f_t: FloatArray) -> NDArray[np.bool_]:
     return out
 
 
+def _midway_poses(T: FloatArray, which: NDArray[np.bool_]) -> FloatArray:
+    """``T`` (N, 4, 4) with each frame in ``which`` replaced by the pose halfway between its two
+    neighbours' (as measured: a replaced neighbour is not used): slerp and linear at one half."""
+    from scipy.spatial.transform import Rotation
+
+    k = np.flatnonzero(which)
+    out = T.copy()
+    if k.size == 0:
+        return out
+    before, after = T[k - 1], T[k + 1]
+    step = Rotation.from_matrix(np.einsum("nji,njk->nik", before[:, :3, :3], after[:, :3, :3]))
+    out[k, :3, :3] = before[:, :3, :3] @ Rotation.from_rotvec(0.5 * step.as_rotvec()).as_matrix()
+    out[k, :3, 3] = 0.5 * (before[:, :3, 3] + after[:, :3, 3])
+    return out
+
+
 def _segment_cost(res: Any, segment: int) -> float:
     """Mean of ``f_t + RETRY_LAMBDA_R f_R`` of one segment over the frames it was fitted on (NaN: none)."""
     f_t = np.asarray(res.f_t)[:, segment]
@@ -973,8 +989,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 )
                 if glitch[:, ci].any():
                     rejected[cam.name] = [int(f) for f in frames_traj[glitch[:, ci]]]
-            if glitch.any():  # fitted again with those frames on rotation only
-                T_meas[glitch] = _rotation_only(T_meas[glitch][:, :3, :3])
+            if glitch.any():  # fitted again with those frames' poses halfway between their neighbours'
+                for ci in range(len(spec.cameras)):
+                    T_meas[:, ci] = _midway_poses(T_meas[:, ci], glitch[:, ci])
                 res = project(T_meas, robot, lambda_R=lambdas, method=params.projection_method)
         timings["projection_s"] = time.perf_counter() - t_proj
         return res, frames_traj, t_traj, ref_cam, rejected
@@ -1071,9 +1088,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         if glitches:
             shown = ", ".join(str(f) for f in glitches[:8]) + (", ..." if len(glitches) > 8 else "")
             cam_warnings[cam.name].append(
-                f"camera {cam.name}: {len(glitches)} tracked frame(s) ({shown}) fitted on rotation only: "
-                "SLAM put each far from both neighbouring frames, where the PCC model fits its translation "
-                "far worse than the trial's others (a one-frame tracking glitch)"
+                f"camera {cam.name}: {len(glitches)} tracked frame(s) ({shown}) fitted on the pose halfway "
+                "between their neighbours': SLAM put each far from both neighbouring frames, where the PCC "
+                "model fits its translation far worse than the trial's others (a one-frame tracking glitch)"
             )
     for ci in order:
         warnings.extend(cam_warnings[spec.cameras[ci].name])
@@ -1175,8 +1192,8 @@ class _CameraDoc(BaseModel):
     frames_total: int
     translation_rejected_frames: list[int] = Field(
         default_factory=list,
-        description="trajectory frames whose SLAM translation was rejected as a one-frame glitch and "
-        "fitted on rotation only (estimate.reject_translation_glitches)",
+        description="trajectory frames whose SLAM pose was rejected as a one-frame glitch and fitted on "
+        "the pose halfway between their neighbours' (estimate.reject_translation_glitches)",
     )
 
 
