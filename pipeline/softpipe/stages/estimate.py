@@ -571,7 +571,7 @@ GLITCH_SPIKE = 4.0
 #: this many times the trial's median. On the ORB-SLAM3 runs of 60 studies (158,000 tracked frames)
 #: both held for 42 of the 165 frames whose SLAM position error was above 0.1 m and five times that
 #: of their neighbours (projected error of those 42: 48 mm on average) and for 136 of the others
-#: (projected error 1.8 mm: fitting them on rotation changes little).
+#: (projected error 1.8 mm: fitting them on their neighbours' halfway pose changes little).
 GLITCH_TRANSLATION = 10.0
 
 

@@ -90,10 +90,10 @@ def _import_parent_main() -> None:
     again (multiprocessing's ``_fixup_main_from_path``) before its work starts: 0.07 s a child for
     the ``softpipe`` command (its CLI module), 0.3-0.45 s on a 2-core machine for a script that
     imports the estimate stage (benchmarks/study.py, bench_estimate.py); a SLAM child and an
-    odometry child per camera. Preloading ``'__main__'``,
-    which is meant to do it once in the server, is dead code before CPython's fix for gh-126631 /
-    gh-137996 (the server is never told the path): this does what that preload does, on any
-    version, and nothing where the server has imported the script already.
+    odometry child per camera. Preloading ``'__main__'``, which is meant to do it once in the
+    server, is dead code before CPython's fix for gh-126631 / gh-137996 (the server is never told
+    the path): this does what that preload does, on any version, and nothing where the server has
+    imported the script already.
     """
     path = os.environ.get(MAIN_ENV)
     main = sys.modules.get("__main__")
