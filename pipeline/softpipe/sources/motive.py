@@ -321,7 +321,7 @@ def _memory_pool() -> pa.MemoryPool:
     """
     try:
         return pa.jemalloc_memory_pool()
-    except NotImplementedError:
+    except NotImplementedError:  # how pyarrow says it was built without jemalloc (e.g. on Windows)
         return pa.system_memory_pool()
 
 
