@@ -138,9 +138,9 @@ DEFAULTS: dict[str, Any] = {
 #: ``pace_overlap: auto`` with a map video (without one: 0, every frame waits). Measured on the 63
 #: paper-sim trials (docs/results.md, "Frames fed while ORB-SLAM3 maps"). With map videos: tracked
 #: >= 95 % in 60 against 62 with every frame waiting, projected e_t mean 0.09 % against 0.17, the
-#: estimate stage 27 % faster. Without map videos, with the fall check below, two runs gave e_t mean
-#: 0.19 and 0.25 % (one cell worse than Table II in the second) against 0.18 and 0.19 % waiting
-#: (9 of 9 cells in both): there the overlap stays off unless asked for.
+#: estimate stage 27 % faster. Without map videos, with the fall check below, three runs gave 9, 8
+#: and 8 of 9 cells no worse than Table II (e_t mean 0.19, 0.25, 0.31 %) against 9 of 9 in each of
+#: three runs waiting (0.18, 0.19, 0.17 %): there the overlap stays off unless asked for.
 OVERLAP = 0.95
 #: ``pace_overlap_fall: auto`` without a map video. Without map videos the overlap alone lost
 #: trajectories ORB-SLAM3 tracks fully when every frame waits (e_t mean 0.26 against 0.19 %, 3

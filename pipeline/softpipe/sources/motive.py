@@ -319,10 +319,9 @@ def _memory_pool() -> pa.MemoryPool:
     (median of 8 fresh processes 0.72 s) against 0.36-0.43 s with jemalloc and 0.35-0.42 s with
     the system allocator; warm, all three take 0.33 s.
     """
-    try:
+    if "jemalloc" in pa.supported_memory_backends():  # not in every build (e.g. Windows wheels)
         return pa.jemalloc_memory_pool()
-    except NotImplementedError:  # how pyarrow says it was built without jemalloc (e.g. on Windows)
-        return pa.system_memory_pool()
+    return pa.system_memory_pool()
 
 
 def _read_block(
