@@ -524,6 +524,37 @@ def test_wide_start_feeds_the_first_frame_then_the_first_moved_far_enough_in_a_n
     assert (tr.state[[i for i in range(40) if i not in skipped]] == "ok").all()
 
 
+def test_with_a_map_video_every_frame_is_fed_and_the_scene_depth_still_measured(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """The near scene of the test above, with a map video: ORB-SLAM3 initialises on the video, so
+    no frame of the trial is held back, but the move's scene depth is measured for the scale check."""
+    seen = _record_fed(monkeypatch)
+    video = tmp_path / "map.mp4"
+    video.write_bytes(b"stand-in: _run_once is replaced")
+    frames = [(i, _shifted(3.0 * min(i, 20))) for i in range(40)]
+    intr = intrinsics(320, 240)
+    params = {"trajectory_start": 30, "init_margin_frames": 5, "calibration_baseline_m": 0.05}
+    tr = O.OrbSlam3Backend().run(frames, intr, {**params, "map_video": str(video)})
+    assert seen == [list(range(40))]
+    info = tr.info["wide_start"]
+    assert not info["used"] and info["skipped_frames"] == 0 and "map video" in info["reason"]
+    assert info["scene_depth_m"] == pytest.approx(intr.K[0, 0] * 0.05 / 60.0, rel=0.01)
+
+
+def test_median_depth_is_along_the_optical_axis_of_the_posed_camera() -> None:
+    from scipy.spatial.transform import Rotation
+
+    T_wc = np.eye(4)
+    T_wc[:3, :3] = Rotation.from_rotvec([0.2, -0.7, 0.4]).as_matrix()
+    T_wc[:3, 3] = [1.0, -2.0, 0.5]
+    z = np.array([0.5, 1.0, 2.0, 3.0, -1.0])  # the last one behind the camera
+    in_camera = np.column_stack([0.3 * z, -0.2 * z, z])
+    points_w = in_camera @ T_wc[:3, :3].T + T_wc[:3, 3]
+    assert O.median_depth(T_wc, points_w) == pytest.approx(1.5)  # median of the four in front
+    assert np.isnan(O.median_depth(T_wc, points_w[-1:]))
+
+
 @pytest.mark.parametrize("retries", [1, 0])
 def test_a_wide_start_without_a_map_by_the_trajectory_start_is_tracked_again_with_every_frame(
     monkeypatch: pytest.MonkeyPatch, retries: int
@@ -726,8 +757,11 @@ def test_a_map_video_is_fed_first_and_the_trial_is_tracked_in_its_map(tmp_path: 
     info = tr.info["map_video"]
     assert info["used"] and info["frames"] == 160 and info["tracked_fraction"] > 0.5, info
     assert tr.frame.tolist() == list(range(100))  # the trial's frames only
-    assert tr.info["wide_start"]["reason"] == "off"
+    # nothing held back (no calibration move length is given, so no scene depth either)
+    assert not tr.info["wide_start"]["used"] and tr.info["wide_start"]["skipped_frames"] == 0
     ok = tr.state == "ok"
+    depth = tr.info["tracked_depth"]  # of the tracked points, each ok frame before the trajectory start
+    assert depth["frames"] and max(depth["frames"]) < 25 and min(depth["median"]) > 0
     assert np.mean(ok[25:]) >= 0.8, "".join(s[0] for s in tr.state)
     assert tr.info["refine"]["used"], tr.info["refine"]  # export times matched on the trial's clock
     est, ref = tr.T_slam_C[ok, :3, 3], poses[ok, :3, 3]

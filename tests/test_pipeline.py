@@ -208,8 +208,81 @@ def test_a_map_scaled_far_from_the_scene_depth_is_tracked_again(
     slam = pd.read_parquet(tmp_path / "processed" / "slam.parquet")
     assert np.allclose(slam[["slam_tx", "slam_ty", "slam_tz"]].to_numpy(), runs[kept == "retry"][:, :3, 3])
     warned = [w for w in res.warnings if "tracked again with 1250 features" in w]
-    assert len(warned) == 1 and "calibration scale was 7.1 times the scene depth" in warned[0]
+    assert len(warned) == 1
+    assert (
+        "calibration scale was 7.1 times what the scene depth of its move shows (scale_to_depth" in warned[0]
+    )
     assert f"kept the {'retry' if kept == 'retry' else 'first run'}" in warned[0]
+
+
+@pytest.mark.parametrize(
+    ("map_video", "units", "retry_units", "kept"),
+    [
+        (True, 0.7, 0.14, "retry"),
+        (True, 0.7, 1.4, "first"),
+        (True, 0.14, None, None),
+        (False, 0.7, None, None),
+    ],
+)
+def test_a_calibration_scale_that_misplaces_the_map_video_map_is_tracked_again(
+    tiny_raw: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    map_video: bool,
+    units: float,
+    retry_units: float | None,
+    kept: str | None,
+) -> None:
+    """ORB-SLAM3 stand-in: the true poses in a map of 1 unit per metre (calibration scale 1 m per
+    unit), the move's image motion showing a scene 0.14 m away, and the map points tracked during
+    the move ``units`` away (SLAM units): 0.7 puts them 5 times as far as the scene, as a move whose
+    SLAM length disagrees with its map. With a map video (no first-map unit to compare with) that
+    sends the camera to a retry, kept when its points lie nearer the scene depth; without one the
+    first-map check decides (ratio 1 / 0.14 here would; scale_retry is off to see only the new one)."""
+    import softpipe.stages.estimate as E
+    from softpipe.slam.base import CameraTrack
+    from softpipe.stages.ingest import IngestParams, run_ingest
+
+    interim = tmp_path / "interim"
+    run_ingest(tiny_raw / "tiny", IngestParams(), interim)
+    truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
+    T_true = transform_from_pose7(truth[POSE].to_numpy())
+    calls: list[dict[str, object]] = []
+    depths = [units, retry_units]
+
+    def fake_backend(backend: str, video: object, intr: object, params: dict, **kw: object) -> CameraTrack:
+        calls.append(dict(params))
+        n = len(T_true)
+        before = [int(f) for f in range(n) if f < 30]
+        info = {
+            "wide_start": {"scene_depth_m": 0.14},
+            "map_video": {"used": map_video, "map_segments": 1, "last_state": "ok", "tracked_fraction": 1.0},
+            "tracked_depth": {"frames": before, "median": [depths[len(calls) - 1]] * len(before)},
+        }
+        return CameraTrack(
+            "orbslam3", np.arange(n), T_true, np.full(n, "ok"), np.full(n, 100), np.zeros(n, int), info=info
+        )
+
+    monkeypatch.setattr(E, "_run_backend", fake_backend)
+    params = E.EstimateParams(backend="orbslam3", bridge_lost=False, scale_retry=map_video)
+    res = E.run_estimate(interim, params, tmp_path / "processed")
+    info = res.cameras["tip"]
+    diag = info["scale_diagnostics"]
+    assert diag["map_depth_units"] == pytest.approx(units if kept != "retry" else retry_units)
+    assert diag["scale_to_map_depth"] == pytest.approx(info["scale"] * diag["map_depth_units"] / 0.14)
+    assert ("scale_to_depth" in diag) == (not map_video)  # a map video's map has no first unit
+    if retry_units is None:
+        assert len(calls) == 1 and "kinematic_retry" not in info
+        suspect = [w for w in res.warnings if "puts the map points" in w]
+        assert bool(suspect) == (map_video and units != 0.14), res.warnings
+        return
+    retry = info["kinematic_retry"]
+    assert len(calls) == 2 and retry["reasons"] == ["scale_to_depth"] and retry["kept"] == kept
+    assert retry["scale_check"] == "scale_to_map_depth"
+    assert retry["scale_to_depth"] == pytest.approx(5.0, rel=1e-3)
+    assert retry["scale_to_depth_retry"] == pytest.approx(retry_units / 0.14, rel=1e-3)
+    warned = [w for w in res.warnings if "tracked again with 1250 features" in w]
+    assert len(warned) == 1 and "was 5 times what the scene depth of its move shows" in warned[0]
 
 
 @pytest.mark.parametrize("bridge", [True, False])

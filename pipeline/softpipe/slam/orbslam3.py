@@ -207,6 +207,14 @@ def map_events(text: str, frame: int, segment: int, started: bool) -> tuple[int,
     return segment, events
 
 
+def median_depth(T_wc: NDArray[np.float64], points_w: NDArray[np.float64]) -> float:
+    """Median depth along the optical axis of world points ``points_w`` (M, 3) seen from the camera
+    posed ``T_wc`` (camera to world); NaN when none is in front of it."""
+    z = ((points_w - T_wc[:3, 3]) @ T_wc[:3, :3])[:, 2]
+    z = z[z > 0]
+    return float(np.median(z)) if z.size else math.nan
+
+
 def _real(x: object) -> str:
     """A float that OpenCV's YAML reader takes as real: ``repr`` always has a '.' or an exponent
     (``0`` would be read as an integer and refused by ORB-SLAM3's ``Camera.k1`` check)."""
@@ -562,6 +570,8 @@ class _WideStart:
     initialiser refused it in the rooms of paper-sim; corners lost; no baseline) every frame is
     fed in order, as without this step. No library call does this:
     ORB-SLAM3 takes no initial frame pair from outside.
+    With ``thin`` False (a map video, on which ORB-SLAM3 initialises) only the scene depth is
+    measured (``info["scene_depth_m"]``, for the estimate stage's check of the scale).
     """
 
     def __init__(
@@ -572,8 +582,10 @@ class _WideStart:
         fx: float,
         baseline_m: float | None,
         near_m: float,
+        thin: bool = True,
     ) -> None:
         self._source = source
+        self._thin = bool(thin)
         self._min_px = float(min_px)
         self._last = int(last)
         self._fx = float(fx)
@@ -619,6 +631,8 @@ class _WideStart:
         self.info.update(moved_px=moved, scene_depth_m=depth if math.isfinite(depth) else None)
         if moved is None:
             self.info["reason"] = "corners lost"
+        elif not self._thin:
+            self.info["reason"] = "a map video: every frame fed in order (the scene depth measured only)"
         elif wide is None:
             self.info["reason"] = f"corners moved {moved:.1f} px, expected {self._min_px:.1f}"
         elif depth > self._near:
@@ -731,10 +745,9 @@ class OrbSlam3Backend:
             for i, img in strided(frames, stride, int(p["trajectory_start"]), every)
         )
         start = int(p["trajectory_start"])
-        # With a map video ORB-SLAM3 initialises on it: the trial's frames need no wide start.
-        min_px = (
-            0.0 if p["map_video"] else float(K[0, 0]) * math.tan(math.radians(float(p["init_parallax_deg"])))
-        )
+        min_px = float(K[0, 0]) * math.tan(math.radians(float(p["init_parallax_deg"])))
+        # With a map video ORB-SLAM3 initialises on it: the trial's frames need no wide start, but
+        # the scene depth of the calibration move still checks the scale.
         wide = _WideStart(
             source,
             min_px,
@@ -742,6 +755,7 @@ class OrbSlam3Backend:
             float(K[0, 0]),
             p["calibration_baseline_m"],
             float(p["init_near_m"]),
+            thin=not p["map_video"],
         )
         # Decided before ORB-SLAM3 starts, so that it sees the frames at its usual pace.
         wide.decide()
@@ -854,6 +868,10 @@ class OrbSlam3Backend:
         segment: list[int] = []
         events: list[dict[str, Any]] = []
         last_points: dict[int, NDArray[np.float64]] = {}
+        # Median depth (SLAM units) of the map points tracked in each ok frame before the trajectory
+        # start: the estimate stage checks the calibration scale against the scene depth with it.
+        depths: dict[int, float] = {}
+        start = int(p["trajectory_start"])
         timings = {"load_s": 0.0, "track_s": 0.0, "shutdown_s": 0.0}
         with tempfile.TemporaryDirectory(prefix="softpipe-orbslam3-") as tmp_name:
             tmp = Path(tmp_name)
@@ -921,6 +939,8 @@ class OrbSlam3Backend:
                             if state == "ok":
                                 mp = np.asarray(slam.tracked_map_points(), dtype=np.float64).reshape(-1, 3)
                                 last_points[seg] = mp
+                                if i < start and len(mp):
+                                    depths[i] = median_depth(poses[-1], mp)
                         else:
                             poses.append(np.full((4, 4), np.nan))
                             if state in ("ok", "recently_lost"):
@@ -972,6 +992,7 @@ class OrbSlam3Backend:
             stopped=stopped,
             pacing=pacing,
             mapped=mapped,
+            depths=depths,
         )
 
     def _assemble(
@@ -994,8 +1015,10 @@ class OrbSlam3Backend:
         stopped: bool = False,
         pacing: dict[str, Any] | None = None,
         mapped: dict[str, Any] | None = None,
+        depths: dict[int, float] | None = None,
     ) -> CameraTrack:
         n = len(frame)
+        depths = depths or {}
         fps = float(p["fps"])
         state = np.asarray(states, dtype="<U16") if n else np.zeros(0, "<U16")
         T = np.asarray(poses).reshape(n, 4, 4) if n else empty_poses(0)
@@ -1082,6 +1105,9 @@ class OrbSlam3Backend:
             "stopped_early": stopped,  # a retry stopped once it could no longer beat the best run
             "pace": pacing or {},
             "map_video": mapped or {"used": False},
+            # frames (ok when tracked; the kept map's are those ok in the returned track) and the
+            # median depth of their tracked map points, SLAM units
+            "tracked_depth": {"frames": sorted(depths), "median": [depths[k] for k in sorted(depths)]},
         }
         return CameraTrack(
             NAME, frame, T, state, np.asarray(points, np.int64), map_id, map_points, keyframe, info

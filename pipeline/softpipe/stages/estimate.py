@@ -636,9 +636,33 @@ def _log_off(ratio: float | None) -> float | None:
     return abs(math.log(float(ratio)))
 
 
+def _scale_check(info: dict[str, Any]) -> str | None:
+    """The diagnostic that checks a camera's calibration scale against its scene depth: the map's
+    first unit (``scale_to_depth``), or for a map started on a map video the depth of the points
+    tracked during the move (``scale_to_map_depth``); None when neither was measured."""
+    diag = info.get("scale_diagnostics") or {}
+    return next((key for key in ("scale_to_depth", "scale_to_map_depth") if key in diag), None)
+
+
 def _scale_off(info: dict[str, Any]) -> float | None:
-    """:func:`_log_off` of a camera's calibration scale against its scene depth, None when not measured."""
-    return _log_off((info.get("scale_diagnostics") or {}).get("scale_to_depth"))
+    """:func:`_log_off` of :func:`_scale_check`'s ratio, None when not measured."""
+    key = _scale_check(info)
+    return None if key is None else _log_off(info["scale_diagnostics"][key])
+
+
+def _map_depth(track: Any, first: int, last: int) -> float | None:
+    """Median over the frames ``first..last`` tracked ok of the median depth of the map points
+    each tracked (SLAM units; ORB-SLAM3's ``info["tracked_depth"]``), None without any."""
+    rec = dict(track.info).get("tracked_depth") or {}
+    frames = np.asarray(rec.get("frames", []), np.int64)
+    depth = np.asarray(rec.get("median", []), np.float64)
+    if frames.size == 0:
+        return None
+    row = np.searchsorted(track.frame, frames)
+    row = np.clip(row, 0, len(track.frame) - 1)
+    use = (track.frame[row] == frames) & (track.state[row] == "ok") & (frames >= first) & (frames <= last)
+    use &= np.isfinite(depth) & (depth > 0)
+    return float(np.median(depth[use])) if use.any() else None
 
 
 def _retry_overrides(params: EstimateParams, info: dict[str, Any]) -> dict[str, Any]:
@@ -825,11 +849,34 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 )
                 use_calib = False
             depth = (dict(track.info).get("wide_start") or {}).get("scene_depth_m")
+            map_first = bool((dict(track.info).get("map_video") or {}).get("used"))
             if use_calib and depth:
+                assert calib is not None
+                diag["scene_depth_m"] = float(depth)
+                # The depth of the map points tracked during the move, scaled, against the scene
+                # depth of its image motion: a move whose SLAM length disagrees with the map it was
+                # tracked in gives a scale that does not fit that map.
+                units = _map_depth(track, calib.first_frame, calib.last_frame)
+                if units is not None:
+                    diag["map_depth_units"] = units
+                    diag["scale_to_map_depth"] = float(scale * units / depth)
+                if (
+                    map_first
+                    and units is not None
+                    and (_log_off(scale * units / depth) or 0.0) > math.log(SCALE_DEPTH_WARN)
+                ):
+                    cam_w.append(
+                        f"camera {cam.name}: the calibration move gives {scale:.3g} m per SLAM unit, which "
+                        f"puts the map points tracked during it {scale * units / depth:.2g} times as far "
+                        f"as the scene depth its image motion shows ({depth:.2g} m): the SLAM map's "
+                        "scale, and with it this camera's translation, is suspect"
+                    )
+            if use_calib and depth and not map_first:
                 # ORB-SLAM3 sets the median depth of its first map to one unit: a map that kept its
                 # first scale through the move gives a scale near the scene depth the corner tracks
-                # of the move give (fx * baseline / displacement).
-                diag["scene_depth_m"], diag["scale_to_depth"] = float(depth), float(scale / depth)
+                # of the move give (fx * baseline / displacement). A map started on a map video has
+                # the unit of that video's first frames instead.
+                diag["scale_to_depth"] = float(scale / depth)
                 if (_log_off(scale / depth) or 0.0) > math.log(SCALE_DEPTH_WARN):
                     cam_w.append(
                         f"camera {cam.name}: the calibration move gives {scale:.3g} m per SLAM unit, "
@@ -1018,7 +1065,10 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             continue
         record: dict[str, Any] = {"reasons": reasons, "cost": cost, "threshold": params.kinematic_retry_cost}
         if off is not None:
-            record["scale_to_depth"] = cam_info[name]["scale_diagnostics"]["scale_to_depth"]
+            check = _scale_check(cam_info[name])
+            assert check is not None
+            record["scale_to_depth"] = cam_info[name]["scale_diagnostics"][check]
+            record["scale_check"] = check
         # Later cameras whose kinematic scale was fitted on this camera's poses: their scale (and what
         # follows from it) is redone on their own SLAM track after the retry.
         redo = [
@@ -1049,7 +1099,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         }
         keep = again is not None and all(better[r] for r in reasons)
         if off_again is not None:
-            record["scale_to_depth_retry"] = cam_info[name]["scale_diagnostics"]["scale_to_depth"]
+            check_again = _scale_check(cam_info[name])
+            assert check_again is not None
+            record["scale_to_depth_retry"] = cam_info[name]["scale_diagnostics"][check_again]
         if keep:
             assert again is not None
             res, frames_traj, t_traj, ref_cam, rejected = again
@@ -1075,7 +1127,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         if "scale_to_depth" in reasons:
             after = record.get("scale_to_depth_retry")
             why.append(
-                f"its calibration scale was {record['scale_to_depth']:.2g} times the scene depth (retry "
+                f"its calibration scale was {record['scale_to_depth']:.2g} times what the scene depth of "
+                f"its move shows ({record['scale_check']}; retry "
                 + (f"{after:.2g})" if after is not None else "not scaled by the move)")
             )
         cam_warnings[name].append(
