@@ -216,12 +216,13 @@ def test_a_map_scaled_far_from_the_scene_depth_is_tracked_again(
 
 
 @pytest.mark.parametrize(
-    ("map_video", "units", "retry_units", "kept"),
+    ("map_video", "units", "retry_units", "kept", "late"),
     [
-        (True, 0.7, 0.14, "retry"),
-        (True, 0.7, 1.4, "first"),
-        (True, 0.14, None, None),
-        (False, 0.7, None, None),
+        (True, 0.7, 0.14, "retry", False),
+        (True, 0.7, 1.4, "first", False),
+        (True, 0.7, 0.14, "retry", True),
+        (True, 0.14, None, None, False),
+        (False, 0.7, None, None, False),
     ],
 )
 def test_a_calibration_scale_that_misplaces_the_map_video_map_is_tracked_again(
@@ -232,13 +233,16 @@ def test_a_calibration_scale_that_misplaces_the_map_video_map_is_tracked_again(
     units: float,
     retry_units: float | None,
     kept: str | None,
+    late: bool,
 ) -> None:
     """ORB-SLAM3 stand-in: the true poses in a map of 1 unit per metre (calibration scale 1 m per
     unit), the move's image motion showing a scene 0.14 m away, and the map points tracked during
     the move ``units`` away (SLAM units): 0.7 puts them 5 times as far as the scene, as a move whose
     SLAM length disagrees with its map. With a map video (no first-map unit to compare with) that
     sends the camera to a retry, kept when its points lie nearer the scene depth; without one the
-    first-map check decides (ratio 1 / 0.14 here would; scale_retry is off to see only the new one)."""
+    first-map check decides (ratio 1 / 0.14 here would; scale_retry is off to see only the new one).
+    ``late``: the retry tracks the move only from frame 10, so it takes the kinematic scale, and is
+    compared on where that scale puts the map's points."""
     import softpipe.stages.estimate as E
     from softpipe.slam.base import CameraTrack
     from softpipe.stages.ingest import IngestParams, run_ingest
@@ -254,14 +258,17 @@ def test_a_calibration_scale_that_misplaces_the_map_video_map_is_tracked_again(
         calls.append(dict(params))
         n = len(T_true)
         before = [int(f) for f in range(n) if f < 30]
+        state = np.full(n, "ok", dtype="<U16")
+        if late and len(calls) == 2:
+            state[:10] = "not_initialized"
+        T = T_true.copy()
+        T[state != "ok"] = np.nan
         info = {
             "wide_start": {"scene_depth_m": 0.14},
             "map_video": {"used": map_video, "map_segments": 1, "last_state": "ok", "tracked_fraction": 1.0},
             "tracked_depth": {"frames": before, "median": [depths[len(calls) - 1]] * len(before)},
         }
-        return CameraTrack(
-            "orbslam3", np.arange(n), T_true, np.full(n, "ok"), np.full(n, 100), np.zeros(n, int), info=info
-        )
+        return CameraTrack("orbslam3", np.arange(n), T, state, np.full(n, 100), np.zeros(n, int), info=info)
 
     monkeypatch.setattr(E, "_run_backend", fake_backend)
     params = E.EstimateParams(backend="orbslam3", bridge_lost=False, scale_retry=map_video)
@@ -280,7 +287,9 @@ def test_a_calibration_scale_that_misplaces_the_map_video_map_is_tracked_again(
     assert len(calls) == 2 and retry["reasons"] == ["scale_to_depth"] and retry["kept"] == kept
     assert retry["scale_check"] == "scale_to_map_depth"
     assert retry["scale_to_depth"] == pytest.approx(5.0, rel=1e-3)
-    assert retry["scale_to_depth_retry"] == pytest.approx(retry_units / 0.14, rel=1e-3)
+    # the kinematic scale of the true poses is 1 m per unit too, up to the fit
+    assert retry["scale_to_depth_retry"] == pytest.approx(retry_units / 0.14, rel=0.02 if late else 1e-3)
+    assert info["scale_source"] == ("kinematics" if late and kept == "retry" else "calibration")
     warned = [w for w in res.warnings if "tracked again with 1250 features" in w]
     assert len(warned) == 1 and "was 5 times what the scene depth of its move shows" in warned[0]
 

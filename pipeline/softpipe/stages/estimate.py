@@ -819,6 +819,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             )
         T_slam = track.T_slam_C.copy()
         T_slam[~posed] = np.nan
+        depth = (dict(track.info).get("wide_start") or {}).get("scene_depth_m")
+        map_first = bool((dict(track.info).get("map_video") or {}).get("used"))
         if use_calib and params.scale == "auto":
             assert calib is not None
             # The baseline is the metric length of the whole move; when SLAM initialises part-way
@@ -848,8 +850,6 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                     "scale from the kinematics instead"
                 )
                 use_calib = False
-            depth = (dict(track.info).get("wide_start") or {}).get("scene_depth_m")
-            map_first = bool((dict(track.info).get("map_video") or {}).get("used"))
             if use_calib and depth:
                 assert calib is not None
                 diag["scene_depth_m"] = float(depth)
@@ -890,6 +890,12 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 T_slam, robot, ci, tie, q_proximal=q_prox, lambda_R=lambdas[robot.cameras[ci].segment]
             )
             source = "kinematics"
+            units = _map_depth(track, calib.first_frame, calib.last_frame) if calib is not None else None
+            if map_first and depth and units is not None:
+                # Not a check of this scale (it is fitted to the PCC model), but what a retry of a
+                # camera sent back by the map-depth check is compared on.
+                diag["scene_depth_m"], diag["map_depth_units"] = float(depth), units
+                diag["scale_to_map_depth"] = float(scale * units / depth)
             if diag.get("at_bound"):
                 cam_w.append(
                     f"camera {cam.name}: the kinematic scale {scale:.3g} lies on its search bound: "
@@ -1094,7 +1100,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             again, cost_again, record["error"] = None, math.nan, str(err)
         better = {
             "cost": cost_again < cost,
-            # a retry scaled another way (from the kinematics) has no ratio: it is not nearer
+            # a retry scaled from the kinematics has no first-map ratio: it is not nearer; with a map
+            # video its kinematic scale is compared on the map-depth ratio like a calibration scale
             "scale_to_depth": off is not None and off_again is not None and off_again < off,
         }
         keep = again is not None and all(better[r] for r in reasons)
