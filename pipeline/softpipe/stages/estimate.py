@@ -665,6 +665,13 @@ def _map_depth(track: Any, first: int, last: int) -> float | None:
     return float(np.median(depth[use])) if use.any() else None
 
 
+def _put_map_depth(diag: dict[str, Any], scale: float, units: float, depth_m: float) -> None:
+    """Record in ``diag`` the SLAM depth ``units`` of the move's tracked points and where ``scale``
+    puts them against the scene depth ``depth_m`` (``scale_to_map_depth``; 1: where they are)."""
+    diag["map_depth_units"] = units
+    diag["scale_to_map_depth"] = float(scale * units / depth_m)
+
+
 def _retry_overrides(params: EstimateParams, info: dict[str, Any]) -> dict[str, Any]:
     """ORB-SLAM3 parameters for a kinematic retry: the next feature count after the runs already made."""
     from softpipe.slam.orbslam3 import DEFAULTS, retry_n_features
@@ -821,6 +828,10 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         T_slam[~posed] = np.nan
         depth = (dict(track.info).get("wide_start") or {}).get("scene_depth_m")
         map_first = bool((dict(track.info).get("map_video") or {}).get("used"))
+        # SLAM depth of the points tracked during the move (does not depend on the scale)
+        units = (
+            _map_depth(track, calib.first_frame, calib.last_frame) if calib is not None and depth else None
+        )
         if use_calib and params.scale == "auto":
             assert calib is not None
             # The baseline is the metric length of the whole move; when SLAM initialises part-way
@@ -851,15 +862,12 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 )
                 use_calib = False
             if use_calib and depth:
-                assert calib is not None
                 diag["scene_depth_m"] = float(depth)
                 # The depth of the map points tracked during the move, scaled, against the scene
                 # depth of its image motion: a move whose SLAM length disagrees with the map it was
                 # tracked in gives a scale that does not fit that map.
-                units = _map_depth(track, calib.first_frame, calib.last_frame)
                 if units is not None:
-                    diag["map_depth_units"] = units
-                    diag["scale_to_map_depth"] = float(scale * units / depth)
+                    _put_map_depth(diag, scale, units, depth)
                 if (
                     map_first
                     and units is not None
@@ -890,12 +898,11 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 T_slam, robot, ci, tie, q_proximal=q_prox, lambda_R=lambdas[robot.cameras[ci].segment]
             )
             source = "kinematics"
-            units = _map_depth(track, calib.first_frame, calib.last_frame) if calib is not None else None
             if map_first and depth and units is not None:
                 # Not a check of this scale (it is fitted to the PCC model), but what a retry of a
                 # camera sent back by the map-depth check is compared on.
-                diag["scene_depth_m"], diag["map_depth_units"] = float(depth), units
-                diag["scale_to_map_depth"] = float(scale * units / depth)
+                diag["scene_depth_m"] = float(depth)
+                _put_map_depth(diag, scale, units, depth)
             if diag.get("at_bound"):
                 cam_w.append(
                     f"camera {cam.name}: the kinematic scale {scale:.3g} lies on its search bound: "
