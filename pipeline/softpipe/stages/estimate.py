@@ -636,18 +636,18 @@ def _log_off(ratio: float | None) -> float | None:
     return abs(math.log(float(ratio)))
 
 
-def _scale_check(info: dict[str, Any]) -> str | None:
-    """The diagnostic that checks a camera's calibration scale against its scene depth: the map's
+def _scale_ratio(info: dict[str, Any]) -> tuple[str, float] | None:
+    """The ratio that checks a camera's scale against its scene depth, with its name: the map's
     first unit (``scale_to_depth``), or for a map started on a map video the depth of the points
     tracked during the move (``scale_to_map_depth``); None when neither was measured."""
     diag = info.get("scale_diagnostics") or {}
-    return next((key for key in ("scale_to_depth", "scale_to_map_depth") if key in diag), None)
+    key = next((k for k in ("scale_to_depth", "scale_to_map_depth") if k in diag), None)
+    return None if key is None else (key, float(diag[key]))
 
 
-def _scale_off(info: dict[str, Any]) -> float | None:
-    """:func:`_log_off` of :func:`_scale_check`'s ratio, None when not measured."""
-    key = _scale_check(info)
-    return None if key is None else _log_off(info["scale_diagnostics"][key])
+def _scale_off(ratio: tuple[str, float] | None) -> float | None:
+    """:func:`_log_off` of a :func:`_scale_ratio`, None when not measured."""
+    return None if ratio is None else _log_off(ratio[1])
 
 
 def _map_depth(track: Any, first: int, last: int) -> float | None:
@@ -899,8 +899,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             )
             source = "kinematics"
             if map_first and depth and units is not None:
-                # Not a check of this scale (it is fitted to the PCC model), but what a retry of a
-                # camera sent back by the map-depth check is compared on.
+                # Recorded for a kinematic scale too: a retry sent back by the map-depth check is
+                # compared on it, and a first run whose kinematic scale misplaces the map's points by
+                # more than SCALE_DEPTH_WARN is retried as a calibration-scaled one is (unwarned).
                 diag["scene_depth_m"] = float(depth)
                 _put_map_depth(diag, scale, units, depth)
             if diag.get("at_bound"):
@@ -1068,7 +1069,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     for k, ci in enumerate(order if params.backend == "orbslam3" else []):
         name = spec.cameras[ci].name
         cost = _segment_cost(res, robot.cameras[ci].segment)
-        off = _scale_off(cam_info[name])
+        ratio = _scale_ratio(cam_info[name])
+        off = _scale_off(ratio)
         reasons = []
         if params.kinematic_retry_cost > 0 and cost > params.kinematic_retry_cost:
             reasons.append("cost")
@@ -1077,11 +1079,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         if not reasons:
             continue
         record: dict[str, Any] = {"reasons": reasons, "cost": cost, "threshold": params.kinematic_retry_cost}
-        if off is not None:
-            check = _scale_check(cam_info[name])
-            assert check is not None
-            record["scale_to_depth"] = cam_info[name]["scale_diagnostics"][check]
-            record["scale_check"] = check
+        if ratio is not None:
+            record["scale_check"], record["scale_to_depth"] = ratio
         # Later cameras whose kinematic scale was fitted on this camera's poses: their scale (and what
         # follows from it) is redone on their own SLAM track after the retry.
         redo = [
@@ -1094,7 +1093,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         saved_cams = {c: (cam_info[c], slam_rows[c], s0_poses[c], cam_warnings[c]) for c in names}
         saved_timings = dict(timings)
         overrides = _retry_overrides(params, cam_info[name])
-        off_again: float | None = None
+        ratio_again: tuple[str, float] | None = None
         try:
             with contextlib.ExitStack() as alongside:
                 process_camera(ci, overrides, alongside)
@@ -1102,9 +1101,10 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                     process_camera(cj, {}, alongside)
             again = project_all()
             cost_again = _segment_cost(again[0], robot.cameras[ci].segment)
-            off_again = _scale_off(cam_info[name])
+            ratio_again = _scale_ratio(cam_info[name])
         except (SlamError, ProjectionError) as err:  # the first run stands; the reason is recorded
             again, cost_again, record["error"] = None, math.nan, str(err)
+        off_again = _scale_off(ratio_again)
         better = {
             "cost": cost_again < cost,
             # a retry scaled from the kinematics has no first-map ratio: it is not nearer; with a map
@@ -1112,10 +1112,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             "scale_to_depth": off is not None and off_again is not None and off_again < off,
         }
         keep = again is not None and all(better[r] for r in reasons)
-        if off_again is not None:
-            check_again = _scale_check(cam_info[name])
-            assert check_again is not None
-            record["scale_to_depth_retry"] = cam_info[name]["scale_diagnostics"][check_again]
+        if ratio_again is not None:
+            record["scale_to_depth_retry"] = ratio_again[1]
         if keep:
             assert again is not None
             res, frames_traj, t_traj, ref_cam, rejected = again
