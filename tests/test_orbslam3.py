@@ -171,6 +171,7 @@ def test_settings_yaml_reads_back_in_opencv(tmp_path: Path) -> None:
         ({"pace": "fast"}, ArgumentError, r"pace: found 'fast'; expected one of mapper, rate, none"),
         ({"pace_fps": -1}, ArgumentError, r"pace_fps: found -1; expected a number >= 0"),
         ({"pace_overlap": 1.5}, ArgumentError, r"pace_overlap: found 1.5; expected 0..1 \(0: off\)"),
+        ({"relocalize_s": 2}, ArgumentError, r"relocalize_s: found 2; expected seconds >= 3 \(ORB-SLAM3's"),
     ],
 )
 def test_bad_params(params: dict[str, object], error: type[Exception], match: str) -> None:
@@ -633,6 +634,37 @@ def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
     assert pace["busy_frames"] >= 1 and pace["threads_cpu_s"] > 0
 
 
+@pytest.mark.slow
+def test_a_camera_lost_for_longer_than_orbslam3_waits_is_relocalised_in_its_map() -> None:
+    """25 calibration + 75 bending frames, 4 s of blank frames (tracking lost), then the first 20
+    bending frames again: tracked in the map of the trajectory start, where ORB-SLAM3's own 3 s rule
+    (``relocalize_s: null``) has started a new map by then and cannot track them."""
+    intr = intrinsics(320, 240)
+    poses = bending_trajectory(n_calib=25, n_traj=75, A=0.05)
+    images = [render(T, intr) for T in poses]
+    seq = list(enumerate([*images, *[np.full((240, 320), 128, np.uint8)] * 120, *images[25:45]]))
+    backend = get_backend("orbslam3")
+    tracks = {r: backend.run(seq, intr, {"trajectory_start": 25, "relocalize_s": r}) for r in (30.0, None)}
+    back = slice(len(seq) - 20, None)  # the frames seen again
+    kept = tracks[30.0]
+    assert np.mean(kept.state[:100] == "ok") >= 0.8 and set(kept.state[100:220]) <= {"recently_lost", "lost"}
+    assert np.mean(kept.state[back] == "ok") >= 0.8, "".join(s[0] for s in kept.state)
+    assert not [e for e in kept.info["maps"] if e["frame"] >= 25]  # never gave its map up
+    # Relocalised where it was: with the similarity that fits the first pass to the rendered path,
+    # the frames seen again are where they were rendered (measured 2-13 mm on the 185 mm path, first
+    # pass 3-32 mm; a pose in another world frame would be off by the scene's size).
+    ok = kept.state == "ok"
+    first, again = ok & (np.arange(len(seq)) < 100), ok & (np.arange(len(seq)) >= len(seq) - 20)
+    truth = np.concatenate([poses[:, :3, 3], np.full((120, 3), np.nan), poses[25:45, :3, 3]])
+    s, R, t = O._umeyama(kept.T_slam_C[first, :3, 3], truth[first])
+    err = np.linalg.norm(s * kept.T_slam_C[again, :3, 3] @ R.T + t - truth[again], axis=1)
+    path = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
+    assert np.sqrt(np.mean(err**2)) < 0.15 * path, (np.sqrt(np.mean(err**2)), path)
+    own = tracks[None]
+    assert any(e["frame"] >= 100 and "new map" in e["event"] for e in own.info["maps"]), own.info["maps"]
+    assert np.mean(own.state[back] == "ok") < 0.2, "".join(s[0] for s in own.state)
+
+
 @dataclass(frozen=True, eq=False)
 class FisheyeIntr(Intr):
     model: str = "equidistant"
@@ -649,6 +681,48 @@ def test_fisheye_intrinsics_give_a_kannala_brandt_camera() -> None:
         O.OrbSlam3Backend().run([], FisheyeIntr(320, 240, base.K, np.zeros(5)), {})
     with pytest.raises(ArgumentError, match=r"intrinsics\.model: found 'omni'"):
         O.OrbSlam3Backend().run([], FisheyeIntr(320, 240, base.K, np.zeros(4), "omni"), {})
+
+
+def test_the_clock_slows_while_the_tracker_is_lost() -> None:
+    clock = O.LostClock(30.0, 2.0, 30.0)  # lost: a tenth of each step (3 s of ORB-SLAM3 = 30 s of video)
+    lost = [False, False, True, True, False, False]
+    fed = [clock.stamp(i, was_lost) for i, was_lost in zip([0, 1, 2, 3, 4, 6], lost, strict=True)]
+    step = 1 / 30
+    want = np.cumsum([0, step, step / 10, step / 10, step, 2 * step]) + 2.0  # frame 6 follows 4: two steps
+    np.testing.assert_allclose(fed, want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(clock.fed, want - 2.0, rtol=0, atol=1e-12)
+    plain = O.LostClock(30.0, 0.0, None)
+    assert [plain.stamp(i, True) for i in (0, 1, 5)] == [0.0, 1 / 30, 5 / 30]
+
+
+def _six_digits(t_s: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Times as ORB-SLAM3's EuRoC export prints them: nanoseconds to 6 significant digits."""
+    return np.array([float(f"{x * 1e9:.6g}") for x in t_s]) * 1e-9
+
+
+def test_exports_are_mapped_back_to_the_frames_fed_at_their_times() -> None:
+    clock = O.LostClock(30.0, 0.0, 30.0)
+    frames = np.array([0, 1, 2, 3, 4, 5, 6, 7])
+    lost = [False, False, True, True, True, False, False, False]  # frames 2-4 fed after a lost frame
+    for f, was_lost in zip(frames, lost, strict=True):
+        clock.stamp(int(f), was_lost)
+    fed = np.asarray(clock.fed)
+    # The export holds every frame but 5 (its row is between frames), plus a map video's row (-1 s),
+    # at times around 200 s (so the 6 digits leave 1 ms).
+    shift = 200.0
+    rows = _six_digits(np.concatenate([[-1.0], fed]) + shift)
+    rows[6] += (rows[7] - rows[6]) / 2  # frame 5's row moved half-way to frame 6
+    T = np.arange(len(rows))
+    t, T_out = O.to_frame_clock(rows - shift, T, fed, frames, 30.0)
+    np.testing.assert_allclose(t, np.r_[-1.0, np.array([0, 1, 2, 3, 4, 6, 7]) / 30.0], atol=1e-9)
+    assert T_out.tolist() == [0, 1, 2, 3, 4, 5, 7, 8]
+    # The frames' own clock: the identity on the frames' times.
+    plain = O.LostClock(30.0, 0.0, None)
+    for f in frames:
+        plain.stamp(int(f), True)
+    rows = _six_digits(frames / 30.0 + 0.01) - 0.01
+    t, _ = O.to_frame_clock(rows, T[:8], np.asarray(plain.fed), frames, 30.0)
+    np.testing.assert_allclose(t, frames / 30.0, atol=1e-12)
 
 
 def test_map_events_open_segments() -> None:

@@ -133,6 +133,11 @@ DEFAULTS: dict[str, Any] = {
     # A video of the scene by the same camera (trial.yaml ``map_video``, filled in by the estimate
     # stage): fed before the frames, so that they are tracked in the map it built. See _feed_map_video.
     "map_video": None,
+    # Seconds of video ORB-SLAM3 keeps relocalising in its map after it lost track from the
+    # trajectory start on, before it gives the map up and starts a new one (its own rule: 3 s of frame
+    # timestamps). While it is lost the timestamps fed advance 3 / relocalize_s as fast as the
+    # video's (see LostClock); null: ORB-SLAM3's 3 s.
+    "relocalize_s": 30.0,
 }
 
 #: ``pace_overlap: auto`` with a map video (without one: 0, every frame waits). Measured on the 63
@@ -310,6 +315,12 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
         )
     if p["map_video"] is not None and not Path(str(p["map_video"])).is_file():
         raise ArgumentError(f"estimate.orbslam3.map_video: file {str(p['map_video'])!r} not found")
+    reloc = p["relocalize_s"]
+    if reloc is not None and not float(reloc) >= ORBSLAM3_LOST_S:
+        raise ArgumentError(
+            f"estimate.orbslam3.relocalize_s: found {reloc}; expected seconds >= {ORBSLAM3_LOST_S:g} "
+            "(ORB-SLAM3's own) or null"
+        )
     base = p["calibration_baseline_m"]
     if base is not None and not float(base) > 0.0:
         raise ArgumentError(
@@ -447,6 +458,73 @@ def _survives(export: Any, path: Path, timeout_s: float = 3.0, attempts: int = 3
         if path.exists():
             path.unlink()  # a partial file from a crashed export
     return 0
+
+
+#: ORB-SLAM3's monocular tracker starts a new map once it has been lost (``RECENTLY_LOST``) for more
+#: than this many seconds of frame timestamps without relocalising (Tracking::Track, a constant).
+ORBSLAM3_LOST_S = 3.0
+
+
+class LostClock:
+    """The timestamps fed to ORB-SLAM3: the frames' own, slowed while the tracker is lost.
+
+    ORB-SLAM3's tracker tries to relocalise every frame while it is lost, in the map it lost, and
+    gives that map up for a new one after :data:`ORBSLAM3_LOST_S` of timestamps. A tip camera that
+    bent out of its map often comes back to it later (the robot straightens), and only a
+    relocalisation in the map that holds the trajectory start brings its frames back (a new map
+    lives in another world frame and is not used). While the last frame fed was lost (from the
+    trajectory start on: before it, a new map may still be the one that holds it), the clock
+    advances ``ORBSLAM3_LOST_S / relocalize_s`` of each frame step, so that ORB-SLAM3 keeps trying for
+    ``relocalize_s`` seconds of video (None: the frames' own timestamps). ORB-SLAM3 uses the
+    timestamps of a monocular camera for nothing else (keyframe spacing counts frames). The fed
+    times are kept, so that :func:`to_frame_clock` can map ORB-SLAM3's exports back to frames.
+    """
+
+    def __init__(self, fps: float, t_off: float, relocalize_s: float | None) -> None:
+        self.fps, self.t_off = fps, t_off
+        self.rate = 1.0 if relocalize_s is None else min(1.0, ORBSLAM3_LOST_S / float(relocalize_s))
+        self.fed: list[float] = []  # per frame fed, on the frames' clock (t_off subtracted)
+        self._last_frame: int | None = None
+
+    def stamp(self, frame: int, lost: bool) -> float:
+        """Timestamp (s) to feed ``frame`` with; ``lost``: the frame fed before it was lost."""
+        if self._last_frame is None:
+            t = frame / self.fps
+        else:
+            step = (frame - self._last_frame) / self.fps
+            t = self.fed[-1] + (step * self.rate if lost else step)
+        self._last_frame = frame
+        self.fed.append(t)
+        return t + self.t_off
+
+
+def to_frame_clock(
+    t: NDArray[np.float64],
+    T: NDArray[np.float64],
+    fed: NDArray[np.float64],
+    frame: NDArray[np.int64],
+    fps: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Export rows (times ``t`` on the frames' clock, poses ``T``) with each time replaced by
+    ``frame / fps`` of the frame fed at it (``fed``, non-decreasing, one per ``frame``).
+
+    A row matches the frame fed nearest its time, within a third of the gap to that frame's
+    neighbours (ORB-SLAM3 prints the nanoseconds with 6 significant digits: 1 ms below 1000 s);
+    rows before the first frame (a map video's) keep their times, rows that match no frame are
+    dropped. With the frames' own timestamps this is the identity on the matched rows.
+    """
+    if not t.size or not fed.size:
+        return t, T
+    hi = np.clip(np.searchsorted(fed, t), 0, len(fed) - 1)
+    lo = np.maximum(hi - 1, 0)
+    pos = np.where(np.abs(fed[lo] - t) <= np.abs(fed[hi] - t), lo, hi)
+    gaps = np.diff(fed)
+    left = np.concatenate([[np.inf], gaps])[pos]
+    right = np.concatenate([gaps, [np.inf]])[pos]
+    tol = np.minimum(np.minimum(left, right), 1.0 / fps) / 3.0
+    before = t < fed[0] - 1.0 / (3.0 * fps)
+    keep = before | (np.abs(fed[pos] - t) < tol)
+    return np.where(before, t, frame[pos] / fps)[keep], T[keep]
 
 
 def _read_euroc(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -904,6 +982,8 @@ class OrbSlam3Backend:
                     *pace_overlap(p),
                 )
                 t_off = 0.0  # timestamp of frame 0: after the map video's frames
+                clock = LostClock(fps, t_off, None)
+                lost = False  # the frame fed before was lost (ORB-SLAM3's RECENTLY_LOST)
                 mapped: dict[str, Any] = {}
                 try:
                     if p["map_video"]:
@@ -914,6 +994,8 @@ class OrbSlam3Backend:
                         events.extend(map_log)
                         t_off = (mapped["frames"] + _MAP_GAP_FRAMES) / fps
                         timings["map_s"] = time.perf_counter() - t0
+                    reloc = p["relocalize_s"]
+                    clock = LostClock(fps, t_off, None if reloc is None else float(reloc))
                     t0 = time.perf_counter()
                     for i, gray in frames:
                         if most_misses is not None and misses > most_misses:
@@ -924,7 +1006,9 @@ class OrbSlam3Backend:
                                 f"{NAME}: frame {i} after frame {idx[-1]}; expected increasing frames"
                             )
                         pacer.before()
-                        res = slam.track_monocular(gray, i / fps + t_off)
+                        # Before the trajectory start a new map may still hold it: ORB-SLAM3's own rule.
+                        res = slam.track_monocular(gray, clock.stamp(i, lost and i > start))
+                        lost = res.state.name == "RECENTLY_LOST"
                         pacer.after(int(res.num_tracked_points))
                         heartbeat()
                         seg, new_events = map_events(reader.read(), i, seg, started=bool(states or mapped))
@@ -971,8 +1055,11 @@ class OrbSlam3Backend:
                 log_tail = (text + reader.read())[-4000:]
             t_exp, T_exp = _read_euroc(export)
             t_kf, T_kf = _read_euroc(kf_export)
-            # On the frames' clock (the map video's frames come before frame 0: negative times).
-            t_exp, t_kf = t_exp - t_off, t_kf - t_off
+            # On the frames' clock (the map video's frames come before frame 0: negative times), each
+            # row's time that of the frame fed at it.
+            fed, fed_frames = np.asarray(clock.fed), np.asarray(idx, np.int64)[: len(clock.fed)]
+            t_exp, T_exp = to_frame_clock(t_exp - t_off, T_exp, fed, fed_frames, fps)
+            t_kf, T_kf = to_frame_clock(t_kf - t_off, T_kf, fed, fed_frames, fps)
         return self._assemble(
             np.asarray(idx, np.int64),
             states,
