@@ -121,8 +121,64 @@ def test_batched_recovers_bends_beyond_pi() -> None:
     phi = np.linspace(-3.0, 3.0, 60)
     d = robot.segments[0].delta_radius_m
     q = np.stack([d * theta * np.cos(phi), d * theta * np.sin(phi), np.full(60, 0.01)], axis=-1)[:, None, :]
-    res = project(camera_poses(q, robot), robot)
+    res = project(camera_poses(q, robot), robot, max_bend_rad=None)
     np.testing.assert_allclose(res.q, q, atol=1e-9, rtol=0)
+    # Bounded at π (the default), the same poses never bend the segment further: the frames within
+    # the bound are recovered as before, the others end on the bound or below it.
+    bounded = project(camera_poses(q, robot), robot)
+    bend = np.hypot(bounded.q[:, 0, 0], bounded.q[:, 0, 1]) / d
+    assert bend.max() <= math.pi + 1e-12
+    inside = theta < math.pi - 0.3
+    np.testing.assert_allclose(bounded.q[inside], q[inside], atol=1e-9, rtol=0)
+
+
+def _loop_twin(q: np.ndarray, robot: Robot) -> np.ndarray:
+    """The configuration that gives the tip camera the same rotation by bending the other way round
+    (θ -> θ - 2π), as (N, 1, 3); a camera at the tip of a one-segment robot."""
+    d = robot.segments[0].delta_radius_m
+    theta = np.hypot(q[:, 0, 0], q[:, 0, 1]) / d
+    twin = q.copy()
+    twin[:, 0, :2] *= ((theta - 2 * math.pi) / theta)[:, None]
+    return twin
+
+
+def test_a_drifted_translation_does_not_loop_the_segment() -> None:
+    """A tip rotation of θ is also the one of a loop bent by 2π − θ the other way. With the
+    measured translation moved 60 % of the way to that loop's (a monocular map's drift), the
+    loop fits better; no segment bends that far, and with the bound (π) the fit keeps the bend
+    below it, on the side of the measured rotation. (The scipy path, warm started from the frame
+    before, stays near the smaller bend anyway: both solvers agree with the bound.)"""
+    seg = Segment("s", 0.15, 0.01, False)
+    robot = Robot((seg,), (Camera("tip", 0, 0.15, np.eye(4)),))
+    theta = np.linspace(0.5, 1.2, 8)  # 29-69 degrees
+    phi = np.linspace(-2.0, 2.0, 8)
+    q = np.stack([0.01 * theta * np.cos(phi), 0.01 * theta * np.sin(phi), np.zeros(8)], axis=-1)[:, None]
+    T = camera_poses(q, robot)
+    T_loop = camera_poses(_loop_twin(q, robot), robot)
+    np.testing.assert_allclose(T_loop[..., :3, :3], T[..., :3, :3], atol=1e-9)  # the same rotation
+    measured = T.copy()
+    measured[..., :3, 3] += 0.6 * (T_loop[..., :3, 3] - T[..., :3, 3])
+    free = project(measured, robot, max_bend_rad=None)
+    bounded = project(measured, robot)
+    free_bend = np.hypot(free.q[:, 0, 0], free.q[:, 0, 1]) / 0.01
+    bend = np.hypot(bounded.q[:, 0, 0], bounded.q[:, 0, 1]) / 0.01
+    assert np.all(free_bend > math.pi)  # unbounded: the loop
+    assert np.all(bend < math.pi) and bounded.converged.all()
+    # The bounded fit bends the way the measured rotation does (the bending plane's direction).
+    cos = np.sum(bounded.q[:, 0, :2] * q[:, 0, :2], axis=1) / (
+        np.linalg.norm(bounded.q[:, 0, :2], axis=1) * np.linalg.norm(q[:, 0, :2], axis=1)
+    )
+    assert np.all(cos > 0.9), cos
+    assert np.all(bounded.cost > free.cost)  # the loop is the cheaper fit: only the bound rules it out
+    ref = project(measured, robot, method="scipy")
+    assert np.abs(ref.q - bounded.q).max() < 1e-8
+
+
+def test_bad_max_bend() -> None:
+    robot = make_robot(1, True)
+    T = camera_poses(np.zeros((2, 1, 3)), robot)
+    with pytest.raises(ArgumentError, match=r"max_bend_rad: expected a number in \(0, 2π\] or None, found 0"):
+        project(T, robot, max_bend_rad=0)
 
 
 @pytest.mark.parametrize("n_segments", [1, 3])

@@ -35,8 +35,9 @@ Units: metres and radians; all poses are 4x4 ``T_a_b`` (docs/conventions.md).
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -210,12 +211,16 @@ class _BatchProblem:
         return r, J
 
 
-def _initial_guess(prob: _SegmentProblem, target: FloatArray) -> FloatArray:
+def _initial_guess(
+    prob: _SegmentProblem, target: FloatArray, max_bend_rad: float | None = None, flip: bool = True
+) -> FloatArray:
     """Closed-form q (n, p) read off the measured poses (n, 4, 4); exact for a noise-free PCC pose.
 
     The centerline frame ``Sč = Ψ T_mount⁻¹`` has its z axis tilted by θ_č toward the bending
     direction and its origin at distance ``L_č sqrt(2 f1(θ_č²))`` from the base. Rotation alone
-    gives θ_č only up to θ ↔ 2π − θ (direction flipped), so both are scored and the better kept.
+    gives θ_č only up to θ ↔ 2π − θ (direction flipped), so both are scored and the better kept;
+    the flipped one only where the segment's bend θ_č / ρ stays within ``max_bend_rad`` (None: no
+    bound), and not at all with ``flip=False``.
     """
     S = target @ invert_transform(prob.mount)
     n = S.shape[0]
@@ -229,7 +234,8 @@ def _initial_guess(prob: _SegmentProblem, target: FloatArray) -> FloatArray:
     best_x = np.zeros((n, prob.n_params))
     best_c = np.full(n, np.inf)
     all_idx = np.arange(n)
-    for th, sign in ((th0, 1.0), (2.0 * math.pi - th0, -1.0)):
+    branches = [(th0, 1.0), (2.0 * math.pi - th0, -1.0)] if flip else [(th0, 1.0)]
+    for branch, (th, sign) in enumerate(branches):
         x = np.zeros((n, prob.n_params))
         # θ_č = ρ Δ / d for the frame at fraction ρ of the arc.
         x[:, 0] = sign * ux * th * prob.d / prob.fraction
@@ -244,6 +250,8 @@ def _initial_guess(prob: _SegmentProblem, target: FloatArray) -> FloatArray:
         c = np.einsum("ij,ij->i", r, r)
         # Ties (a rotation-only frame: both branches give the same rotation) keep θ_č <= π.
         better = c < best_c - 1e-12 * (1.0 + np.where(np.isfinite(best_c), best_c, 0.0))
+        if branch and max_bend_rad is not None:
+            better &= th / prob.fraction <= max_bend_rad
         best_x[better] = x[better]
         best_c[better] = c[better]
     return best_x
@@ -263,6 +271,61 @@ def _fold_rotation_only(x: FloatArray, prob: _SegmentProblem, idx: NDArray[np.in
     if np.any(fold):
         factor = -(2.0 * math.pi - theta_c[fold]) / theta_c[fold]
         x[idx[fold], :2] = delta[fold] * factor[:, None]
+
+
+def _bend(x: FloatArray, prob: _SegmentProblem) -> FloatArray:
+    """The segment's bending angle θ = |Δ| / d (rad) of fits x (n, p)."""
+    return np.asarray(np.hypot(x[:, 0], x[:, 1]) / prob.d)
+
+
+def _within_bend(
+    x: FloatArray,
+    converged: NDArray[np.bool_],
+    prob: _SegmentProblem,
+    idx: NDArray[np.intp],
+    max_bend_rad: float,
+    refit: Callable[[NDArray[np.intp]], tuple[FloatArray, NDArray[np.bool_]]],
+) -> None:
+    """Bring fits of frames ``idx`` that bend their segment beyond ``max_bend_rad`` back (in place).
+
+    A tip rotation is also reached by bending the other way round by 2π − θ; a translation
+    measured poorly (a monocular map's drift) can make that loop the cheaper fit, although no
+    segment of the robot bends so far. ``refit(frames)`` fits such frames again from the
+    closed-form guess of the smaller bend; where that fit too goes beyond the bound, its Δ is
+    scaled back onto it (not a minimum of the cost: reported not converged).
+    """
+    over = idx[_bend(x[idx], prob) > max_bend_rad]
+    if over.size == 0:
+        return
+    x_new, conv = refit(over)
+    theta = _bend(x_new, prob)
+    beyond = theta > max_bend_rad
+    if np.any(beyond):
+        x_new[beyond, :2] *= (max_bend_rad / theta[beyond])[:, None]
+        conv = conv & ~beyond
+    x[over], converged[over] = x_new, conv
+
+
+def _refit(
+    seg: Segment,
+    cam: Camera,
+    target: FloatArray,
+    lam: float,
+    method: Method,
+    max_bend_rad: float,
+    max_iterations: int,
+    xtol: float,
+    frames: NDArray[np.intp],
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Frames ``frames`` of ``target`` (N, 4, 4) fitted from the closed-form guess of the smaller
+    bend, by the solver ``method``: (x (n, p), converged (n,))."""
+    sub = _SegmentProblem(seg, cam, target[frames], lam)
+    x0 = _initial_guess(sub, target[frames], max_bend_rad, flip=False)
+    if method == "batched":
+        x, conv, _ = _lm_batched(_BatchProblem(seg, cam, target[frames], lam), x0, max_iterations, xtol)
+        return x, conv
+    fits = [_scipy_frame(sub, j, x0[j], xtol, max_iterations) for j in range(frames.size)]
+    return np.array([f[0] for f in fits]), np.array([f[1] for f in fits], dtype=bool)
 
 
 def _solve_spd(A: FloatArray, g: FloatArray) -> FloatArray:
@@ -375,6 +438,34 @@ def _lm_batched(
     return x.T.copy(), converged, iterations
 
 
+def _scipy_frame(
+    prob: _SegmentProblem, k: int, start: FloatArray, xtol: float, max_iterations: int
+) -> tuple[FloatArray, bool, int]:
+    """MINPACK LM on frame ``k`` from ``start``: (x, converged, residual evaluations)."""
+    idx = np.array([k])
+    eps = float(np.finfo(float).eps)
+
+    def fun(v: FloatArray) -> FloatArray:
+        return prob.residual(v[None, :], idx, False)[0][0]
+
+    def jac(v: FloatArray) -> FloatArray:
+        return prob.residual(v[None, :], idx, True)[1][0]
+
+    start = start.copy()
+    if prob.n_params == 3 and prob.w_t[k] == 0.0:
+        start[2] = 0.0  # rotation only: δL is not measured and stays at its nominal 0
+    if np.abs(start).max() < 1e-12:
+        # MINPACK's first trust region is 100 ‖x0‖ (100 only when x0 = 0): a start at
+        # rounding level (a straight frame's fit) would stop it at once on the step test.
+        start[:] = 0.0
+    # xtol is the same relative-step test as the batched path's; ftol and gtol at machine
+    # epsilon leave it in charge.
+    sol = least_squares(
+        fun, start, jac=jac, method="lm", xtol=xtol, ftol=eps, gtol=eps, max_nfev=max_iterations * 10
+    )
+    return sol.x, bool(sol.status > 0), int(sol.nfev)
+
+
 def _fit_scipy(
     prob: _SegmentProblem, valid: NDArray[np.bool_], xtol: float, max_iterations: int
 ) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.int64]]:
@@ -384,32 +475,9 @@ def _fit_scipy(
     converged = np.zeros(n, dtype=bool)
     nfev = np.zeros(n, dtype=np.int64)
     x_prev = np.zeros(prob.n_params)  # the trial starts with the robot straight (DESIGN.md 4)
-    eps = float(np.finfo(float).eps)
     for k in np.flatnonzero(valid):
-        idx = np.array([k])
-
-        def fun(v: FloatArray, idx: NDArray[np.intp] = idx) -> FloatArray:
-            return prob.residual(v[None, :], idx, False)[0][0]
-
-        def jac(v: FloatArray, idx: NDArray[np.intp] = idx) -> FloatArray:
-            return prob.residual(v[None, :], idx, True)[1][0]
-
-        # xtol is the same relative-step test as the batched path's; ftol and gtol at machine
-        # epsilon leave it in charge.
-        start = x_prev.copy()
-        if prob.n_params == 3 and prob.w_t[k] == 0.0:
-            start[2] = 0.0  # rotation only: δL is not measured and stays at its nominal 0
-        if np.abs(start).max() < 1e-12:
-            # MINPACK's first trust region is 100 ‖x0‖ (100 only when x0 = 0): a start at
-            # rounding level (a straight frame's fit) would stop it at once on the step test.
-            start[:] = 0.0
-        sol = least_squares(
-            fun, start, jac=jac, method="lm", xtol=xtol, ftol=eps, gtol=eps, max_nfev=max_iterations * 10
-        )
-        x[k] = sol.x
-        converged[k] = bool(sol.status > 0)
-        nfev[k] = int(sol.nfev)
-        x_prev = sol.x
+        x[k], converged[k], nfev[k] = _scipy_frame(prob, int(k), x_prev, xtol, max_iterations)
+        x_prev = x[k]
     return x, converged, nfev
 
 
@@ -457,6 +525,7 @@ def project(
     *,
     max_iterations: int = 100,
     xtol: float = 1e-10,
+    max_bend_rad: float | None = math.pi,
 ) -> ProjectionResult:
     """Fit the PCC configuration to measured camera poses, frame by frame (Algorithm 1).
 
@@ -468,7 +537,8 @@ def project(
     (base to tip). ``xtol`` is the relative step tolerance of both
     solvers: a frame stops when its LM step is below ``xtol (‖q‖ + xtol)`` (MINPACK's test).
     ``max_iterations`` bounds the LM iterations per frame (scipy: 10x as many residual
-    evaluations).
+    evaluations). ``max_bend_rad`` bounds each segment's bending angle θ = |Δ| / d (None: no
+    bound; see :func:`_within_bend`).
 
     Raises ProjectionError when a segment has no camera or several; ArgumentError on a wrong
     shape, inf values, poses that are not rigid transforms, or bad options.
@@ -479,6 +549,10 @@ def project(
     if not (isinstance(xtol, int | float) and float(np.finfo(float).eps) <= xtol < 1):
         # MINPACK refuses tolerances below machine epsilon.
         raise ArgumentError(f"xtol: expected a number in [2.2e-16, 1), found {xtol!r}")
+    if max_bend_rad is not None and not (
+        isinstance(max_bend_rad, int | float) and 0 < max_bend_rad <= 2 * math.pi
+    ):
+        raise ArgumentError(f"max_bend_rad: expected a number in (0, 2π] or None, found {max_bend_rad!r}")
     cams = segment_cameras(robot)
     N, nS = T.shape[0], robot.n_segments
     # A camera counts as measured when its rotation (and last row) is finite; a NaN translation
@@ -511,11 +585,16 @@ def project(
         x = np.full((N, prob.n_params), np.nan)
         if method == "batched":
             if idx.size:
-                x0 = _initial_guess(_SegmentProblem(seg, cam, target[idx], lam), target[idx])
+                x0 = _initial_guess(_SegmentProblem(seg, cam, target[idx], lam), target[idx], max_bend_rad)
                 batch = _BatchProblem(seg, cam, target[idx], lam)
                 x[idx], converged[idx, i], iterations[idx, i] = _lm_batched(batch, x0, max_iterations, xtol)
         else:
             x, converged[:, i], iterations[:, i] = _fit_scipy(prob, valid, xtol, max_iterations)
+        if max_bend_rad is not None and idx.size:
+            refit = functools.partial(
+                _refit, seg, cam, target, lam, method, max_bend_rad, max_iterations, xtol
+            )
+            _within_bend(x, converged[:, i], prob, idx, max_bend_rad, refit)
         _fold_rotation_only(x, prob, np.flatnonzero(valid & ~has_t[:, cams[i]]))
         q[:, i, : prob.n_params] = x
         q[valid, i, prob.n_params :] = 0.0

@@ -216,6 +216,7 @@ def scale_from_kinematics(
     scale_bounds: tuple[float, float] = (1e-3, 1e3),
     grid_points: int = 31,
     xtol: float = 1e-10,
+    max_bend_rad: float | None = math.pi,
 ) -> tuple[float, dict[str, Any]]:
     """The scale (m per SLAM unit) that minimises the total projection cost of one camera's trial.
 
@@ -226,7 +227,8 @@ def scale_from_kinematics(
     length set by the segment), which is what makes the scale observable. The objective is
     scanned on ``grid_points`` log-spaced scales within ``scale_bounds`` (on at most 300 frames
     spread over the trial), then refined on all frames by bounded Brent minimisation in log s
-    between the best grid point's neighbours (tolerance ``xtol`` in log s).
+    between the best grid point's neighbours (tolerance ``xtol`` in log s). ``max_bend_rad`` is the
+    projection's bound on the segment's bend (:func:`softpipe.projection.project`).
 
     For a camera on segment i > 0, ``q_proximal`` (N, i, 3) gives the already fitted proximal
     segments (Algorithm 1 order): the camera is fitted in segment i's base frame through them.
@@ -286,7 +288,9 @@ def scale_from_kinematics(
         T_S0_C = _anchor(T, tracked, T_S0_C0, math.exp(log_s), k0)
         # Eq. (5): the camera in its segment's base frame through the fitted proximal segments.
         target = T_base_inv[sel] @ T_S0_C[usable[sel]]
-        return project(target[:, None], single, lambda_R=lambda_R, method="batched")
+        return project(
+            target[:, None], single, lambda_R=lambda_R, method="batched", max_bend_rad=max_bend_rad
+        )
 
     # The coarse scan only has to find the basin: it runs on at most _GRID_FRAMES evenly spread
     # frames; the refinement uses them all.

@@ -98,6 +98,14 @@ class EstimateParams(BaseModel):
         960, ge=0, description="videos wider than this are shrunk for SLAM (0: never); intrinsics follow"
     )
     projection_method: Literal["batched", "scipy"] = "batched"
+    max_bend_deg: float | None = Field(
+        180.0,
+        gt=0,
+        le=360,
+        description="the projection bends no segment further than this (deg; null: no bound). A tip "
+        "rotation is also reached by looping the other way round; a drifted SLAM translation can make "
+        "that loop the better fit",
+    )
     isolate_backend: bool = Field(
         True, description="run each camera's SLAM in a child process so a native crash fails only that trial"
     )
@@ -367,6 +375,7 @@ def _proximal_q(
     s0_poses: dict[str, tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]],
     frames: NDArray[np.int64],
     lambda_R: tuple[float, ...],
+    max_bend_rad: float | None,
 ) -> FloatArray | None:
     """q (N, i, 3) of the segments proximal to camera ``camera_index``'s segment i, fitted to
     the proximal cameras' S0 poses at the same frames (None for a camera on the first segment)."""
@@ -385,7 +394,7 @@ def _proximal_q(
         have = np.array([r >= 0 for r in rows])
         T[have, j] = T_k[[r for r in rows if r >= 0]]
     sub = Robot(segments=tuple(robot.segments[:seg]), cameras=tuple(robot.cameras[k] for k in prox))
-    return project(T, sub, lambda_R=lambda_R[:seg]).q
+    return project(T, sub, lambda_R=lambda_R[:seg], max_bend_rad=max_bend_rad).q
 
 
 def _slam_size(width: int, height: int, max_width: int) -> tuple[int, int] | None:
@@ -697,6 +706,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     spec = trial.spec
     robot = to_robot(spec)
     lambdas = segment_lambdas(params, robot)
+    max_bend = None if params.max_bend_deg is None else math.radians(params.max_bend_deg)
     frames_df, _ = tables.read_table(interim_dir / "frames.parquet", tables.FRAMES)
     warnings: list[str] = []
     cam_info: dict[str, dict[str, Any]] = {}
@@ -893,9 +903,15 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                         "this camera's translation, is suspect"
                     )
         if not use_calib:
-            q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), lambdas)
+            q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), lambdas, max_bend)
             scale, diag = align.scale_from_kinematics(
-                T_slam, robot, ci, tie, q_proximal=q_prox, lambda_R=lambdas[robot.cameras[ci].segment]
+                T_slam,
+                robot,
+                ci,
+                tie,
+                q_proximal=q_prox,
+                lambda_R=lambdas[robot.cameras[ci].segment],
+                max_bend_rad=max_bend,
             )
             source = "kinematics"
             if map_first and depth and units is not None:
@@ -1040,7 +1056,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 j = np.where(left_closer, j - 1, j)
             close = np.abs(t_c[j] - t_traj) <= 0.5 * period
             T_meas[close, ci] = T_c[j[close]]
-        res = project(T_meas, robot, lambda_R=lambdas, method=params.projection_method)
+        res = project(T_meas, robot, lambda_R=lambdas, method=params.projection_method, max_bend_rad=max_bend)
         rejected: dict[str, list[int]] = {}
         if params.reject_translation_glitches:
             glitch = np.zeros(T_meas.shape[:2], dtype=bool)
@@ -1053,7 +1069,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             if glitch.any():  # fitted again with those frames' poses halfway between their neighbours'
                 for ci in range(len(spec.cameras)):
                     T_meas[:, ci] = _midway_poses(T_meas[:, ci], glitch[:, ci])
-                res = project(T_meas, robot, lambda_R=lambdas, method=params.projection_method)
+                res = project(
+                    T_meas, robot, lambda_R=lambdas, method=params.projection_method, max_bend_rad=max_bend
+                )
         timings["projection_s"] = time.perf_counter() - t_proj
         return res, frames_traj, t_traj, ref_cam, rejected
 
