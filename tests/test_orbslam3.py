@@ -842,4 +842,6 @@ def test_a_map_video_is_fed_first_and_the_trial_is_tracked_in_its_map(tmp_path: 
     R, t, s = umeyama_alignment(est.T, ref.T, with_scale=True)
     rmse = float(np.sqrt(np.mean(np.sum((ref - (s * est @ R.T + t)) ** 2, axis=1))))
     path = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
-    assert rmse < 0.10 * path, (rmse, path)
+    # Measured: 1.1-2.3 mm on the 185 mm path (4 runs), 20.5 mm in one CI run (ORB-SLAM3 is not
+    # deterministic); a wrong pose convention gives tens of % of the path.
+    assert rmse < 0.15 * path, (rmse, path)

@@ -982,7 +982,6 @@ class OrbSlam3Backend:
                     *pace_overlap(p),
                 )
                 t_off = 0.0  # timestamp of frame 0: after the map video's frames
-                clock = LostClock(fps, t_off, None)
                 lost = False  # the frame fed before was lost (ORB-SLAM3's RECENTLY_LOST)
                 mapped: dict[str, Any] = {}
                 try:
