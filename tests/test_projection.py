@@ -130,6 +130,7 @@ def test_batched_recovers_bends_beyond_pi() -> None:
     assert bend.max() <= math.pi + 1e-12
     inside = theta < math.pi - 0.3
     np.testing.assert_allclose(bounded.q[inside], q[inside], atol=1e-9, rtol=0)
+    assert not bounded.bend_bounded[inside].any() and bounded.bend_bounded[theta > math.pi + 0.3].all()
 
 
 def _loop_twin(q: np.ndarray, robot: Robot) -> np.ndarray:
@@ -164,6 +165,7 @@ def test_a_drifted_translation_does_not_loop_the_segment() -> None:
     bend = np.hypot(bounded.q[:, 0, 0], bounded.q[:, 0, 1]) / 0.01
     assert np.all(free_bend > math.pi)  # unbounded: the loop
     assert np.all(bend < math.pi) and bounded.converged.all()
+    assert bounded.bend_bounded.all() and not free.bend_bounded.any()  # the bound acted on each frame
     # The bounded fit bends the way the measured rotation does (the bending plane's direction).
     cos = np.sum(bounded.q[:, 0, :2] * q[:, 0, :2], axis=1) / (
         np.linalg.norm(bounded.q[:, 0, :2], axis=1) * np.linalg.norm(q[:, 0, :2], axis=1)

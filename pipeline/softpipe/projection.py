@@ -71,6 +71,9 @@ class ProjectionResult:
     - ``converged`` (N, nS) bool: the solver's convergence test passed (False where untracked).
     - ``iterations`` (N, nS) int: LM iterations (batched) or residual evaluations (scipy).
     - ``T_S0_C_projected`` (N, nC, 4, 4): camera poses in S0 from the fitted q; NaN where untracked.
+    - ``bend_bounded`` (N, nS) bool: frames the bound acted on: the batched start's loop branch
+      fitted better but lay beyond ``max_bend_rad``, or the fit ended beyond it and was fitted again
+      within it (:func:`_within_bend`).
     """
 
     q: FloatArray
@@ -83,6 +86,7 @@ class ProjectionResult:
     T_S0_C_projected: FloatArray
     method: str
     lambda_R: tuple[float, ...]  # per segment, base to tip
+    bend_bounded: NDArray[np.bool_]
 
 
 def segment_cameras(robot: Robot) -> tuple[int, ...]:
@@ -213,14 +217,15 @@ class _BatchProblem:
 
 def _initial_guess(
     prob: _SegmentProblem, target: FloatArray, max_bend_rad: float | None = None, flip: bool = True
-) -> FloatArray:
+) -> tuple[FloatArray, NDArray[np.bool_]]:
     """Closed-form q (n, p) read off the measured poses (n, 4, 4); exact for a noise-free PCC pose.
 
     The centerline frame ``Sč = Ψ T_mount⁻¹`` has its z axis tilted by θ_č toward the bending
     direction and its origin at distance ``L_č sqrt(2 f1(θ_č²))`` from the base. Rotation alone
     gives θ_č only up to θ ↔ 2π − θ (direction flipped), so both are scored and the better kept;
     the flipped one only where the segment's bend θ_č / ρ stays within ``max_bend_rad`` (None: no
-    bound), and not at all with ``flip=False``.
+    bound), and not at all with ``flip=False``. Returns the guess and the frames (n,) where the
+    flipped branch fitted better but lay beyond the bound.
     """
     S = target @ invert_transform(prob.mount)
     n = S.shape[0]
@@ -233,6 +238,7 @@ def _initial_guess(
     dist = np.linalg.norm(S[:, :3, 3], axis=1)
     best_x = np.zeros((n, prob.n_params))
     best_c = np.full(n, np.inf)
+    excluded = np.zeros(n, dtype=bool)
     all_idx = np.arange(n)
     branches = [(th0, 1.0), (2.0 * math.pi - th0, -1.0)] if flip else [(th0, 1.0)]
     for branch, (th, sign) in enumerate(branches):
@@ -251,10 +257,12 @@ def _initial_guess(
         # Ties (a rotation-only frame: both branches give the same rotation) keep θ_č <= π.
         better = c < best_c - 1e-12 * (1.0 + np.where(np.isfinite(best_c), best_c, 0.0))
         if branch and max_bend_rad is not None:
-            better &= th / prob.fraction <= max_bend_rad
+            within = th / prob.fraction <= max_bend_rad
+            excluded = better & ~within
+            better &= within
         best_x[better] = x[better]
         best_c[better] = c[better]
-    return best_x
+    return best_x, excluded
 
 
 def _fold_rotation_only(x: FloatArray, prob: _SegmentProblem, idx: NDArray[np.intp]) -> None:
@@ -285,18 +293,19 @@ def _within_bend(
     idx: NDArray[np.intp],
     max_bend_rad: float,
     refit: Callable[[NDArray[np.intp]], tuple[FloatArray, NDArray[np.bool_]]],
-) -> None:
+) -> NDArray[np.intp]:
     """Bring fits of frames ``idx`` that bend their segment beyond ``max_bend_rad`` back (in place).
 
     A tip rotation is also reached by bending the other way round by 2π − θ; a translation
     measured poorly (a monocular map's drift) can make that loop the cheaper fit, although no
     segment of the robot bends so far. ``refit(frames)`` fits such frames again from the
     closed-form guess of the smaller bend; where that fit too goes beyond the bound, its Δ is
-    scaled back onto it (not a minimum of the cost: reported not converged).
+    scaled back onto it (not a minimum of the cost: reported not converged). Returns the frames
+    fitted again.
     """
     over = idx[_bend(x[idx], prob) > max_bend_rad]
     if over.size == 0:
-        return
+        return over
     x_new, conv = refit(over)
     theta = _bend(x_new, prob)
     beyond = theta > max_bend_rad
@@ -304,6 +313,7 @@ def _within_bend(
         x_new[beyond, :2] *= (max_bend_rad / theta[beyond])[:, None]
         conv = conv & ~beyond
     x[over], converged[over] = x_new, conv
+    return over
 
 
 def _refit(
@@ -320,7 +330,7 @@ def _refit(
     """Frames ``frames`` of ``target`` (N, 4, 4) fitted from the closed-form guess of the smaller
     bend, by the solver ``method``: (x (n, p), converged (n,))."""
     sub = _SegmentProblem(seg, cam, target[frames], lam)
-    x0 = _initial_guess(sub, target[frames], max_bend_rad, flip=False)
+    x0, _ = _initial_guess(sub, target[frames], max_bend_rad, flip=False)
     if method == "batched":
         x, conv, _ = _lm_batched(_BatchProblem(seg, cam, target[frames], lam), x0, max_iterations, xtol)
         return x, conv
@@ -569,6 +579,7 @@ def project(
     q = np.full((N, nS, 3), np.nan)
     converged = np.zeros((N, nS), dtype=bool)
     iterations = np.zeros((N, nS), dtype=np.int64)
+    bend_bounded = np.zeros((N, nS), dtype=bool)
     f_t = np.full((N, nS), np.nan)
     f_R = np.full((N, nS), np.nan)
     valid = np.ones(N, dtype=bool)
@@ -585,7 +596,9 @@ def project(
         x = np.full((N, prob.n_params), np.nan)
         if method == "batched":
             if idx.size:
-                x0 = _initial_guess(_SegmentProblem(seg, cam, target[idx], lam), target[idx], max_bend_rad)
+                x0, bend_bounded[idx, i] = _initial_guess(
+                    _SegmentProblem(seg, cam, target[idx], lam), target[idx], max_bend_rad
+                )
                 batch = _BatchProblem(seg, cam, target[idx], lam)
                 x[idx], converged[idx, i], iterations[idx, i] = _lm_batched(batch, x0, max_iterations, xtol)
         else:
@@ -594,7 +607,7 @@ def project(
             refit = functools.partial(
                 _refit, seg, cam, target, lam, method, max_bend_rad, max_iterations, xtol
             )
-            _within_bend(x, converged[:, i], prob, idx, max_bend_rad, refit)
+            bend_bounded[_within_bend(x, converged[:, i], prob, idx, max_bend_rad, refit), i] = True
         _fold_rotation_only(x, prob, np.flatnonzero(valid & ~has_t[:, cams[i]]))
         q[:, i, : prob.n_params] = x
         q[valid, i, prob.n_params :] = 0.0
@@ -619,6 +632,7 @@ def project(
         T_S0_C_projected=_projected_poses(q, robot),
         method=method,
         lambda_R=lams,
+        bend_bounded=bend_bounded,
     )
 
 

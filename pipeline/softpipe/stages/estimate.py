@@ -1165,7 +1165,16 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             f"camera {name}: {'; '.join(why)}; tracked again with {overrides['n_features']} features: "
             f"kept the {'retry' if keep else 'first run'}"
         )
-    for cam in spec.cameras:
+    for ci, cam in enumerate(spec.cameras):
+        bounded = frames_traj[np.asarray(res.bend_bounded)[:, robot.cameras[ci].segment]]
+        cam_info[cam.name]["bend_bounded_frames"] = [int(f) for f in bounded]
+        if bounded.size:
+            shown = ", ".join(str(int(f)) for f in bounded[:8]) + (", ..." if bounded.size > 8 else "")
+            cam_warnings[cam.name].append(
+                f"camera {cam.name}: {bounded.size} frame(s) ({shown}) kept within max_bend_deg "
+                f"({params.max_bend_deg:g}): the SLAM translation there fits a loop of the segment better "
+                "than the bend its rotation shows (a drifting map)"
+            )
         glitches = rejected.get(cam.name, [])
         cam_info[cam.name]["translation_rejected_frames"] = glitches
         if glitches:
@@ -1277,6 +1286,11 @@ class _CameraDoc(BaseModel):
         default_factory=list,
         description="trajectory frames whose SLAM pose was rejected as a one-frame glitch and fitted on "
         "the pose halfway between their neighbours' (estimate.reject_translation_glitches)",
+    )
+    bend_bounded_frames: list[int] = Field(
+        default_factory=list,
+        description="trajectory frames where the fit of the camera's segment was kept within "
+        "estimate.max_bend_deg: a loop beyond it fitted the measured pose better",
     )
 
 
