@@ -1056,7 +1056,7 @@ class OrbSlam3Backend:
             t_kf, T_kf = _read_euroc(kf_export)
             # On the frames' clock (the map video's frames come before frame 0: negative times), each
             # row's time that of the frame fed at it.
-            fed, fed_frames = np.asarray(clock.fed), np.asarray(idx, np.int64)[: len(clock.fed)]
+            fed, fed_frames = np.asarray(clock.fed), np.asarray(idx, np.int64)  # one per frame fed
             t_exp, T_exp = to_frame_clock(t_exp - t_off, T_exp, fed, fed_frames, fps)
             t_kf, T_kf = to_frame_clock(t_kf - t_off, T_kf, fed, fed_frames, fps)
         return self._assemble(

@@ -613,6 +613,11 @@ def _translation_glitches(T: FloatArray, f_t: FloatArray) -> NDArray[np.bool_]:
     return out
 
 
+def _shown(frames: Any, most: int = 8) -> str:
+    """The first ``most`` frame numbers of ``frames`` for a warning, "..." after them when there are more."""
+    return ", ".join(str(int(f)) for f in frames[:most]) + (", ..." if len(frames) > most else "")
+
+
 def _midway_poses(T: FloatArray, which: NDArray[np.bool_]) -> FloatArray:
     """``T`` (N, 4, 4) with each frame in ``which`` replaced by the pose halfway between its two
     neighbours' (as measured: a replaced neighbour is not used): slerp and linear at one half."""
@@ -1169,20 +1174,19 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         bounded = frames_traj[np.asarray(res.bend_bounded)[:, robot.cameras[ci].segment]]
         cam_info[cam.name]["bend_bounded_frames"] = [int(f) for f in bounded]
         if bounded.size:
-            shown = ", ".join(str(int(f)) for f in bounded[:8]) + (", ..." if bounded.size > 8 else "")
             cam_warnings[cam.name].append(
-                f"camera {cam.name}: {bounded.size} frame(s) ({shown}) kept within max_bend_deg "
+                f"camera {cam.name}: {bounded.size} frame(s) ({_shown(bounded)}) kept within max_bend_deg "
                 f"({params.max_bend_deg:g}): the SLAM translation there fits a loop of the segment better "
                 "than the bend its rotation shows (a drifting map)"
             )
         glitches = rejected.get(cam.name, [])
         cam_info[cam.name]["translation_rejected_frames"] = glitches
         if glitches:
-            shown = ", ".join(str(f) for f in glitches[:8]) + (", ..." if len(glitches) > 8 else "")
             cam_warnings[cam.name].append(
-                f"camera {cam.name}: {len(glitches)} tracked frame(s) ({shown}) fitted on the pose halfway "
-                "between their neighbours': SLAM put each far from both neighbouring frames, where the PCC "
-                "model fits its translation far worse than the trial's others (a one-frame tracking glitch)"
+                f"camera {cam.name}: {len(glitches)} tracked frame(s) ({_shown(glitches)}) fitted on the "
+                "pose halfway between their neighbours': SLAM put each far from both neighbouring frames, "
+                "where the PCC model fits its translation far worse than the trial's others (a one-frame "
+                "tracking glitch)"
             )
     for ci in order:
         warnings.extend(cam_warnings[spec.cameras[ci].name])
