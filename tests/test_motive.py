@@ -624,6 +624,38 @@ def test_non_unit_quaternion(good_csv: Path) -> None:
         read_motive_csv(good_csv)
 
 
+def test_bodies_in_threads_as_one_by_one(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Bodies turned into tracks in a thread pool give what one thread gives; the first bad body
+    in the file's order is the one reported, whichever thread finished first."""
+    from softpipe.sources import motive
+
+    bodies = {name: make_body(name, n=80, seed=s) for s, name in enumerate("abcde", start=5)}
+    path = write_motive_csv(tmp_path / "t.csv", bodies, length_unit="cm")
+    pooled = read_motive_csv(path)
+    monkeypatch.setattr(motive, "_BODY_THREADS", 1)
+    single = read_motive_csv(path)
+    for name, body in bodies.items():
+        np.testing.assert_array_equal(pooled.bodies[name].pose, single.bodies[name].pose)
+        np.testing.assert_array_equal(pooled.bodies[name].valid, body.valid)
+        np.testing.assert_allclose(
+            pooled.bodies[name].pose[body.valid, :3], body.pose[body.valid, :3], atol=1e-8
+        )
+        np.testing.assert_array_equal(
+            pooled.bodies[name].mean_marker_error_m, single.bodies[name].mean_marker_error_m
+        )
+    monkeypatch.undo()
+    rows = raw_rows(path)
+    rot = {rows[3][j]: j for j in range(2, len(rows[3])) if rows[5][j] == "Rotation" and rows[6][j] == "X"}
+    rows[7 + 2][rot["e"] : rot["e"] + 4] = ["0", "0", "0", "0.5"]  # the last body, early
+    rows[7 + 60][rot["b"] : rot["b"] + 4] = ["0", "0", "0", "2"]  # the second body, late
+    with path.open("w", newline="") as fh:
+        csv.writer(fh, lineterminator="\r\n").writerows(rows)
+    with pytest.raises(
+        MotiveCSVError, match=r"line 68: rigid body 'b' quaternion has norm 2; expected a unit"
+    ):
+        read_motive_csv(path)
+
+
 def test_infinite_cell(good_csv: Path) -> None:
     rows = raw_rows(good_csv)
     rows[9][7] = "inf"  # a position cell of the first body, third data row

@@ -28,6 +28,7 @@ import math
 import re
 import warnings as pywarnings
 from collections.abc import Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -528,6 +529,37 @@ def _rigid_pose(table: pa.Table, asset: _Asset, rotation_type: str, scale: float
     return _PoseBlock(rows.T, present, partial, bad_row, bad_norm)
 
 
+def _mean_marker_error(table: pa.Table, asset: _Asset, scale: float) -> NDArray[np.float64] | None:
+    """The body's mean marker error column in metres (None: not exported, or empty throughout)."""
+    col = next((asset.columns[(q, "")] for q in _ERROR_QUANTITIES if (q, "") in asset.columns), None)
+    if col is None:
+        return None
+    err = _col(table, col)
+    if not np.any(np.isfinite(err)):
+        return None
+    return np.multiply(err, scale, out=err) if err.flags.writeable else err * scale
+
+
+#: Threads that turn the parsed columns into the rigid bodies' blocks. numpy releases the GIL in
+#: the copies and ufuncs that do it, so on the benchmark file (5 bodies, 400,000 rows, 2 cores) two
+#: threads took the whole read from 0.45 to 0.40 s (best of 7), where the parse alone takes 0.31.
+_BODY_THREADS = 2
+
+
+def _body_blocks(
+    table: pa.Table, rigid: list[_Asset], rotation_type: str, scale: float
+) -> list[tuple[_Asset, _PoseBlock, NDArray[np.float64] | None]]:
+    """Each rigid body's pose block and mean marker error, in the order of ``rigid``."""
+
+    def one(asset: _Asset) -> tuple[_Asset, _PoseBlock, NDArray[np.float64] | None]:
+        return asset, _rigid_pose(table, asset, rotation_type, scale), _mean_marker_error(table, asset, scale)
+
+    if len(rigid) < 2:
+        return [one(x) for x in rigid]
+    with ThreadPoolExecutor(min(_BODY_THREADS, len(rigid)), thread_name_prefix="motive") as pool:
+        return list(pool.map(one, rigid))
+
+
 def _infer_unit_from_table(
     table: pa.Table, assets: list[_Asset], rigid_names: set[str]
 ) -> tuple[str, float, str]:
@@ -816,8 +848,8 @@ def _read_motive_csv(path: Path) -> MocapData:
 
     bodies: dict[str, BodyTrack] = {}
     quaternion = rotation_type == "Quaternion"
-    for x in rigid:
-        pose, present, partial, bad_row, bad_norm = _rigid_pose(table, x, rotation_type, scale)
+    for x, block, mme in _body_blocks(table, rigid, rotation_type, scale):
+        pose, present, partial, bad_row, bad_norm = block
         if partial:
             warnings.append(
                 f"rigid body '{x.name}': {partial} row(s) with some pose cells empty treated as untracked"
@@ -834,12 +866,6 @@ def _read_motive_csv(path: Path) -> MocapData:
             quat = Rotation.from_euler(rotation_type, angles, degrees=True).as_quat()[:, [3, 0, 1, 2]]
             quat *= np.where(quat[:, :1] < 0.0, -1.0, 1.0)
             pose[present, 3:] = quat
-        err_col = next((x.columns[(q, "")] for q in _ERROR_QUANTITIES if (q, "") in x.columns), None)
-        mme = None
-        if err_col is not None:
-            err = _col(table, err_col)
-            if np.any(np.isfinite(err)):
-                mme = np.multiply(err, scale, out=err) if err.flags.writeable else err * scale
         bodies[x.name] = BodyTrack.from_checked(x.name, t_ns, pose, present, mean_marker_error_m=mme)
     markers: dict[str, MarkerTrack] = {}
     position_buf: NDArray[np.float64] | None = None  # reused like pose_buf
