@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import shutil
-import threading
-from collections.abc import Iterator
 from fractions import Fraction
 from pathlib import Path
 
@@ -15,7 +13,6 @@ import pytest
 
 from softpipe.errors import ArgumentError, RosbagError, VideoError
 from softpipe.sources.video import (
-    Prefetch,
     count_frames,
     index_bag_images,
     index_video,
@@ -172,59 +169,6 @@ def test_iter_frames_gray_content_and_index(written: tuple[Path, np.ndarray]) ->
     for (_, img), src in zip(frames, ramp_frames(24), strict=True):
         assert img.dtype == np.uint8 and img.shape == (48, 64)
         assert abs(float(img.mean()) - float(src.mean())) < 2.0  # lossy, but levels are 8 apart
-
-
-def test_prefetch_gives_the_decoded_frames_in_order(written: tuple[Path, np.ndarray]) -> None:
-    path, _ = written
-    before = set(threading.enumerate())
-    ahead = Prefetch(iter_frames(path), depth=3)
-    # the thread runs from construction on (before a SLAM system whose threads are watched is built)
-    assert any(t.name == "softpipe-prefetch" for t in set(threading.enumerate()) - before)
-    got = list(ahead)
-    want = list(iter_frames(path))
-    assert [i for i, _ in got] == [i for i, _ in want] == list(range(24))
-    for (_, a), (_, b) in zip(got, want, strict=True):
-        np.testing.assert_array_equal(a, b)
-    assert next(ahead, None) is None
-
-
-def test_prefetch_raises_the_source_error_after_its_frames() -> None:
-    def source() -> Iterator[tuple[int, np.ndarray]]:
-        for i in range(5):
-            yield i, np.full((4, 4), i, np.uint8)
-        raise VideoError("clip.mp4: decoding failed at frame 5")
-
-    ahead = Prefetch(source(), depth=2)
-    assert [next(ahead)[0] for _ in range(5)] == [0, 1, 2, 3, 4]
-    with pytest.raises(VideoError, match="decoding failed at frame 5"):
-        next(ahead)
-    assert next(ahead, None) is None
-
-
-def test_prefetch_closed_early_stops_and_closes_its_source() -> None:
-    closed = threading.Event()
-
-    def source() -> Iterator[tuple[int, np.ndarray]]:
-        try:
-            for i in range(1000):
-                yield i, np.zeros((4, 4), np.uint8)
-        finally:
-            closed.set()
-
-    ahead = Prefetch(source(), depth=2)
-    assert next(ahead)[0] == 0
-    ahead.close()
-    assert closed.is_set()  # the thread has ended, the source's cleanup has run
-    assert next(ahead, None) is None
-    closed.clear()
-    dropped = Prefetch(source(), depth=2)
-    thread = dropped._thread
-    assert next(dropped)[0] == 0
-    del dropped  # a consumer that stops early without closing
-    thread.join(5.0)
-    assert not thread.is_alive() and closed.is_set()
-    with pytest.raises(ArgumentError, match="depth: expected an integer >= 1, found 0"):
-        Prefetch(source(), depth=0)
 
 
 def test_iter_frames_bgr_scale_and_range(written: tuple[Path, np.ndarray]) -> None:

@@ -26,9 +26,7 @@ stream's time base (a :class:`fractions.Fraction` of a second).
 from __future__ import annotations
 
 import math
-import queue
 import re
-import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from fractions import Fraction
@@ -515,81 +513,6 @@ def _decode(
             raise VideoError(f"{path}: decoding failed at frame {i}: {err}") from err
     finally:
         container.close()
-
-
-class Prefetch(Iterator[tuple[int, Uint8Array]]):
-    """Frames from ``source`` decoded ``depth`` ahead in a thread of their own.
-
-    A consumer that waits between frames (softpipe.slam.pacing waits for ORB-SLAM3's mapping)
-    then finds the next frame decoded: PyAV decodes and OpenCV resizes without the GIL. The thread
-    starts here, at construction, so that it exists before a SLAM system whose threads are told
-    apart as the ones that appear while it is built (softpipe.slam.pacing.ThreadWatch). An error of
-    the source is raised by ``next`` where it would have been, after the frames before it.
-    :meth:`close`, or dropping the last reference, stops the thread, which then closes the source.
-    Written here because the standard library's executors hand back results, not a bounded
-    stream that stops when its consumer does.
-    """
-
-    def __init__(self, source: Iterator[tuple[int, Uint8Array]], depth: int = 8) -> None:
-        self._stop = threading.Event()  # first: __del__ sets it also after a refused depth
-        if not isinstance(depth, int) or depth < 1:
-            raise ArgumentError(f"depth: expected an integer >= 1, found {depth!r}")
-        self._queue: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=depth)
-        self._done = False
-        # The thread holds the queue and the event, not this object: dropping it stops the thread.
-        self._thread = threading.Thread(
-            target=_prefetch_run,
-            args=(source, self._queue, self._stop),
-            name="softpipe-prefetch",
-            daemon=True,
-        )
-        self._thread.start()
-
-    def __next__(self) -> tuple[int, Uint8Array]:
-        if self._done:
-            raise StopIteration
-        kind, payload = self._queue.get()
-        if kind == "frame":
-            return payload
-        self._done = True
-        self._thread.join()
-        if kind == "error":
-            raise payload
-        raise StopIteration
-
-    def close(self) -> None:
-        """Stop decoding ahead and wait for the thread (which closes the source)."""
-        self._done = True
-        self._stop.set()
-        self._thread.join()
-
-    def __del__(self) -> None:
-        self._stop.set()
-
-
-def _prefetch_run(source: Iterator[Any], out: queue.Queue[tuple[str, Any]], stop: threading.Event) -> None:
-    """Body of :class:`Prefetch`'s thread: the source's items, then its end or its error, into ``out``."""
-
-    def put(item: tuple[str, Any]) -> bool:
-        while not stop.is_set():
-            try:
-                out.put(item, timeout=0.05)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    try:
-        for item in source:
-            if not put(("frame", item)):
-                return
-        put(("end", None))
-    except BaseException as err:  # handed to the consumer, which raises it in its own thread
-        put(("error", err))
-    finally:
-        close = getattr(source, "close", None)
-        if close is not None:
-            close()
 
 
 # ----------------------------------------------------------------------------- write

@@ -143,15 +143,10 @@ def start_child(target: Callable[[Any, tuple[Any, ...]], None], args: tuple[Any,
 
 
 def frames(video: Path, size: tuple[int, int] | None = None) -> Iterator[tuple[int, NDArray[np.uint8]]]:
-    """The video's frames, gray, at ``size`` (None: as decoded), decoded ahead in a thread.
+    """The video's frames, gray, at ``size`` (None: as decoded)."""
+    from softpipe.sources.video import iter_frames
 
-    The decoding then overlaps the waits of the pacer (softpipe.slam.pacing) instead of adding to
-    them: on the throughput clip (178 frames, 640x480) it took 0.45 s of the SLAM child's main
-    thread. The thread starts here, before the backend builds its SLAM system.
-    """
-    from softpipe.sources.video import Prefetch, iter_frames
-
-    return Prefetch(iter_frames(video, gray=True, scale=size))
+    yield from iter_frames(video, gray=True, scale=size)
 
 
 def track(
