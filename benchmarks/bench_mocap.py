@@ -38,7 +38,7 @@ import pyarrow.csv as pacsv
 from scipy.spatial.transform import Rotation
 
 from softpipe.sources.mocap import BodyTrack, MocapData
-from softpipe.sources.motive import read_motive_csv, write_motive_csv
+from softpipe.sources.motive import NULL_CELLS, read_motive_csv, write_motive_csv
 
 TARGET_ROWS_PER_S = 1_000_000
 
@@ -76,7 +76,7 @@ def bare_parse(path: Path) -> Callable[[], pa.Table]:
     types["c0"] = pa.int64()
     read_opts = pacsv.ReadOptions(column_names=names)
     parse_opts = pacsv.ParseOptions(quote_char=False, double_quote=False)
-    conv_opts = pacsv.ConvertOptions(column_types=types)
+    conv_opts = pacsv.ConvertOptions(column_types=types, null_values=NULL_CELLS)
 
     def parse() -> pa.Table:
         with pa.memory_map(str(path)) as source:

@@ -563,6 +563,34 @@ def test_non_numeric_cell(good_csv: Path) -> None:
         read_motive_csv(good_csv)
 
 
+@pytest.mark.parametrize("cell", ["NULL", "#N/A", "NA"])
+def test_null_words_refused_by_name(good_csv: Path, cell: str) -> None:
+    """Only empty cells and NaN are missing samples; other null spellings are not guessed at."""
+    rows = raw_rows(good_csv)
+    rows[9][4] = cell
+    with good_csv.open("w", newline="") as fh:
+        csv.writer(fh, lineterminator="\r\n").writerows(rows)
+    with pytest.raises(
+        MotiveCSVError, match=rf"line 10, column 5: found '{cell}'; expected a number or an empty cell"
+    ):
+        read_motive_csv(good_csv)
+
+
+@pytest.mark.parametrize("cell", ["", "NaN", "nan"])
+def test_empty_and_nan_cells_are_missing_samples(good_csv: Path, cell: str) -> None:
+    before = read_motive_csv(good_csv).bodies["b"]
+    assert before.valid[2]
+    rows = raw_rows(good_csv)
+    rows[9][4] = cell
+    with good_csv.open("w", newline="") as fh:
+        csv.writer(fh, lineterminator="\r\n").writerows(rows)
+    after = read_motive_csv(good_csv)
+    body = after.bodies["b"]
+    assert not body.valid[2] and np.isnan(body.pose[2]).all()
+    np.testing.assert_array_equal(np.delete(body.valid, 2), np.delete(before.valid, 2))
+    assert any("some pose cells empty" in w for w in after.warnings)
+
+
 def test_non_integer_frame(good_csv: Path) -> None:
     rows = raw_rows(good_csv)
     rows[8][0] = "1.5"

@@ -325,6 +325,14 @@ def _memory_pool() -> pa.MemoryPool:
     return pa.system_memory_pool()
 
 
+#: The cells read as a missing sample: Motive leaves an occluded sample's cells empty, and other
+#: writers put NaN there. Not pyarrow's default list (17 spellings, "NULL", "#N/A", "NA" among them),
+#: which every numeric cell is checked against: with it the benchmark file's bare parse took
+#: 0.311 s against 0.285-0.290 s (best of 7), and a cell such as "NULL" in a number column is
+#: then refused by name rather than read as an occlusion.
+NULL_CELLS = ["", "NaN", "nan", "-NaN", "-nan"]
+
+
 def _read_block(
     path: Path,
     offset: int,
@@ -363,7 +371,7 @@ def _read_block(
         block_size=1 << 20,
     )
     keep = [names[j] for j in [frame_col, time_col, *include]]
-    conv_opts = pacsv.ConvertOptions(column_types=types, include_columns=keep)
+    conv_opts = pacsv.ConvertOptions(column_types=types, include_columns=keep, null_values=NULL_CELLS)
     table: pa.Table | None = None
     failure = ""
     # Without quote handling a quoted number cannot convert to a number and a quoted comma or line
