@@ -552,22 +552,11 @@ def test_unknown_length_unit(good_csv: Path) -> None:
         read_motive_csv(good_csv)
 
 
-def test_non_numeric_cell(good_csv: Path) -> None:
+@pytest.mark.parametrize("cell", ["abc", "NULL", "#N/A", "NA"])
+def test_non_numeric_cell(good_csv: Path, cell: str) -> None:
+    """Only empty cells and NaN are missing samples; null spellings such as NULL are not guessed at."""
     rows = raw_rows(good_csv)
-    rows[9][4] = "abc"  # third data row, Rotation Z
-    with good_csv.open("w", newline="") as fh:
-        csv.writer(fh, lineterminator="\r\n").writerows(rows)
-    with pytest.raises(
-        MotiveCSVError, match=r"line 10, column 5: found 'abc'; expected a number or an empty cell"
-    ):
-        read_motive_csv(good_csv)
-
-
-@pytest.mark.parametrize("cell", ["NULL", "#N/A", "NA"])
-def test_null_words_refused_by_name(good_csv: Path, cell: str) -> None:
-    """Only empty cells and NaN are missing samples; other null spellings are not guessed at."""
-    rows = raw_rows(good_csv)
-    rows[9][4] = cell
+    rows[9][4] = cell  # third data row, Rotation Z
     with good_csv.open("w", newline="") as fh:
         csv.writer(fh, lineterminator="\r\n").writerows(rows)
     with pytest.raises(
