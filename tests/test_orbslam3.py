@@ -143,9 +143,7 @@ from softpipe.slam.base import CameraTrack, fill_skipped  # noqa: E402
 
 def test_settings_yaml_reads_back_in_opencv(tmp_path: Path) -> None:
     K = np.array([[500.0, 0, 319.5], [0, 501.0, 239.5], [0, 0, 1]])
-    text = O.settings_yaml(
-        640, 480, K, np.array([0.1, -0.2, 0.001, 0.002]), {**O.DEFAULTS, "n_features": 1100}
-    )
+    text = O.settings_yaml(640, 480, K, np.array([0.1, -0.2, 0.001, 0.002]), O.DEFAULTS)
     f = tmp_path / "s.yaml"
     f.write_text(text)
     fs = cv2.FileStorage(str(f), cv2.FILE_STORAGE_READ)
@@ -153,7 +151,7 @@ def test_settings_yaml_reads_back_in_opencv(tmp_path: Path) -> None:
     assert fs.getNode("Camera.k1").real() == 0.1 and fs.getNode("Camera.k3").isReal()
     assert fs.getNode("Camera.k3").real() == 0.0  # a zero is still written as a real
     assert fs.getNode("Camera.width").isInt() and int(fs.getNode("Camera.width").real()) == 640
-    assert int(fs.getNode("ORBextractor.nFeatures").real()) == 1100
+    assert int(fs.getNode("ORBextractor.nFeatures").real()) == O.DEFAULTS["n_features"]
     fs.release()
     with pytest.raises(ArgumentError, match="beyond k3"):
         O.settings_yaml(640, 480, K, np.array([0, 0, 0, 0, 0, 0.1, 0, 0.0]), O.DEFAULTS)
@@ -307,40 +305,6 @@ def test_a_lost_run_is_retried_with_other_features_until_one_tracks(monkeypatch:
     assert calls[0]["fed"] == calls[1]["fed"] == list(range(8))
     assert calls[0]["most_misses"] is None and calls[1]["most_misses"] == 3
     assert tr.state.tolist() == ["lost"] + ["ok"] * 7
-
-
-@pytest.mark.parametrize(
-    ("width", "height", "want"),
-    [
-        (320, 240, 1000),
-        (640, 360, 1000),
-        (640, 480, 1000),
-        (800, 600, 1250),  # 4:3 frames: 1000 times the width over 640
-        (1280, 960, 2000),
-        (960, 540, 1300),  # 16:9: sqrt(960 * 540 / 307200) = 1.299
-        (1920, 1080, 2600),
-    ],
-)
-def test_auto_features_follow_the_frame_size(width: int, height: int, want: int) -> None:
-    assert O.auto_n_features(width, height) == want
-
-
-def test_auto_features_resolved_before_the_runs(monkeypatch: pytest.MonkeyPatch) -> None:
-    calls = _fake_runs(monkeypatch, [[0, 0, 0, -1, -1, -1], [0] * 6])
-    frames = [(i, np.zeros((540, 960), np.uint8)) for i in range(6)]
-    tr = O.OrbSlam3Backend().run(frames, intrinsics(960, 540), {"trajectory_start": 2})
-    assert [c["n_features"] for c in calls] == [1300, 1625]  # the retry: 1.25 times the resolved count
-    assert "ORBextractor.nFeatures: 1300" in str(calls[0]["text"])
-    assert [s["n_features"] for s in tr.info["runs"]["settings"]] == [1300, 1625]
-
-
-@pytest.mark.parametrize("value", ["many", 50, 1000.5, True])
-def test_bad_feature_counts_are_refused(value: object) -> None:
-    frames = [(i, np.zeros((240, 320), np.uint8)) for i in range(3)]
-    with pytest.raises(
-        ArgumentError, match=r"estimate.orbslam3.n_features: found .*expected an integer >= 100 or 'auto'"
-    ):
-        O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {"n_features": value})
 
 
 def test_retries_stop_at_their_count_and_keep_the_best(monkeypatch: pytest.MonkeyPatch) -> None:

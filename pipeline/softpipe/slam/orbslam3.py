@@ -85,9 +85,7 @@ NAME = "orbslam3"
 DEFAULTS: dict[str, Any] = {
     "vocabulary": None,  # path of a DBoW2 text vocabulary; None = softpipe's default
     "fps": 30.0,  # camera frame rate, Hz (ORB-SLAM3 uses it for keyframe spacing)
-    # ORB features a frame; "auto": AUTO_FEATURES at 640x480 and below, more on larger frames
-    # (auto_n_features).
-    "n_features": "auto",
+    "n_features": 1000,
     "scale_factor": 1.2,
     "n_levels": 8,
     "ini_th_fast": 20,
@@ -174,21 +172,6 @@ def pace_overlap(p: Mapping[str, Any]) -> tuple[float, float | None]:
 RETRY_FEATURE_FACTORS = (1.25, 0.8, 1.5, 0.65)
 
 
-#: ``n_features: auto`` on frames of 640x480 or fewer pixels.
-AUTO_FEATURES = 1000
-#: ... and on larger frames, scaled by the square root of the area ratio (the image's linear size):
-#: 1300 at 960x540, the SLAM size of 1080p videos. On the throughput clip at 960x540, 1000 features
-#: tracked it in 11 of 16 runs (7 at the first attempt, the others after the 1250-feature retry),
-#: 1300 in 4 of 4 (3 at the first), 1400 in 12 of 12 (8) and 1700 in 4 of 4 (2); docs/results.md.
-AUTO_FEATURES_PIXELS = 640 * 480
-
-
-def auto_n_features(width: int, height: int) -> int:
-    """ORB features for ``n_features: auto`` on ``width`` x ``height`` frames (multiples of 50)."""
-    scale = max(1.0, math.sqrt(int(width) * int(height) / AUTO_FEATURES_PIXELS))
-    return round(AUTO_FEATURES * scale / 50.0) * 50
-
-
 def retry_n_features(n_features: int, j: int) -> int:
     """ORB features of retry ``j`` (1-based) of a camera tracked with ``n_features``."""
     factor = RETRY_FEATURE_FACTORS[(j - 1) % len(RETRY_FEATURE_FACTORS)]
@@ -272,7 +255,6 @@ def settings_yaml(
         camera = ['Camera.type: "KannalaBrandt8"', *(f"Camera.k{i + 1}: {_real(dist[i])}" for i in range(4))]
     else:
         camera = ['Camera.type: "PinHole"', *_radtan_lines(dist)]
-    n_features = auto_n_features(width, height) if p["n_features"] == "auto" else int(p["n_features"])
     lines = [
         "%YAML:1.0",
         camera[0],
@@ -286,7 +268,7 @@ def settings_yaml(
         # The rate of the frames ORB-SLAM3 sees (it spaces keyframes by it).
         f"Camera.fps: {_real(float(p['fps']) / int(p.get('stride', 1)))}",
         "Camera.RGB: 0",  # softpipe passes grayscale
-        f"ORBextractor.nFeatures: {n_features}",
+        f"ORBextractor.nFeatures: {int(p['n_features'])}",
         f"ORBextractor.scaleFactor: {_real(p['scale_factor'])}",
         f"ORBextractor.nLevels: {int(p['n_levels'])}",
         f"ORBextractor.iniThFAST: {int(p['ini_th_fast'])}",
@@ -309,12 +291,8 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
     for key, lo in (("fps", 0.0), ("scale_factor", 1.0)):
         if not float(p[key]) > lo:
             raise ArgumentError(f"estimate.orbslam3.{key}: found {p[key]}; expected > {lo}")
-    nf = p["n_features"]
-    if nf != "auto" and (isinstance(nf, bool) or not isinstance(nf, int) or nf < 100):
-        raise ArgumentError(
-            f"estimate.orbslam3.n_features: found {nf!r}; expected an integer >= 100 or 'auto'"
-        )
     for key, lo in (
+        ("n_features", 100),
         ("n_levels", 1),
         ("ini_th_fast", 1),
         ("min_th_fast", 1),
@@ -834,8 +812,6 @@ class OrbSlam3Backend:
         """
         p = _check(check_params(NAME, params, DEFAULTS))
         width, height, K, dist = check_intrinsics(intrinsics)
-        if p["n_features"] == "auto":  # the settings recorded in estimate.json give the number
-            p["n_features"] = auto_n_features(width, height)
         model = distortion_model(intrinsics)
         settings_text = settings_yaml(width, height, K, dist, p, model)
         runs = int(p["runs"])

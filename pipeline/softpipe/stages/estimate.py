@@ -688,16 +688,10 @@ def _put_map_depth(diag: dict[str, Any], scale: float, units: float, depth_m: fl
 
 def _retry_overrides(params: EstimateParams, info: dict[str, Any]) -> dict[str, Any]:
     """ORB-SLAM3 parameters for a kinematic retry: the next feature count after the runs already made."""
-    from softpipe.slam.orbslam3 import AUTO_FEATURES, retry_n_features
+    from softpipe.slam.orbslam3 import DEFAULTS, retry_n_features
 
-    runs_info = (info.get("backend_info") or {}).get("runs") or {}
-    runs = int(runs_info.get("count", 1))
-    # The plain run's count, as the backend recorded it ("auto" resolved for the frame size; a kept
-    # retry's own settings hold its count). A backend that records none: the parameter, with "auto"
-    # read as the count for frames up to 640x480.
-    first = (runs_info.get("settings") or [{}])[0]
-    n0 = first.get("n_features", params.orbslam3.get("n_features", "auto"))
-    n0 = AUTO_FEATURES if n0 == "auto" else int(n0)
+    runs = int(((info.get("backend_info") or {}).get("runs") or {}).get("count", 1))
+    n0 = int(params.orbslam3.get("n_features", DEFAULTS["n_features"]))
     return {"n_features": retry_n_features(n0, runs), "retries": 0, "runs": 1}
 
 
