@@ -438,8 +438,8 @@ def _fill(out: NDArray[np.float64], column: pa.ChunkedArray, scale: float | None
     """Copy a float64 column's values into ``out`` (N,), times ``scale`` when given.
 
     The values under empty cells are whatever pyarrow's buffers hold: callers mask them. Copying
-    from zero-copy views of each chunk's buffer writes every value once; ``to_numpy`` would first
-    build a NaN-filled array of its own.
+    from zero-copy views of each chunk's buffer writes every value once (then scales it in place);
+    ``to_numpy`` would first build a NaN-filled array of its own.
     """
     views = [
         np.frombuffer(chunk.buffers()[1], dtype=np.float64, count=len(chunk), offset=chunk.offset * 8)
