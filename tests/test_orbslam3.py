@@ -307,6 +307,16 @@ def test_a_lost_run_is_retried_with_other_features_until_one_tracks(monkeypatch:
     assert tr.state.tolist() == ["lost"] + ["ok"] * 7
 
 
+def test_a_retry_on_larger_frames_extracts_more_features(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = _fake_runs(monkeypatch, [[0, 0, 0, -1, -1, -1], [0] * 6])
+    frames = [(i, np.zeros((540, 960), np.uint8)) for i in range(6)]
+    tr = O.OrbSlam3Backend().run(frames, intrinsics(960, 540), {"trajectory_start": 2})
+    assert [c["n_features"] for c in calls] == [1000, 1624]  # 1000 * 1.25 * sqrt(960 * 540 / 307200)
+    assert "ORBextractor.nFeatures: 1624" in str(calls[1]["text"])
+    assert tr.info["runs"]["frame_size"] == [960, 540]
+    assert [s["n_features"] for s in tr.info["runs"]["settings"]] == [1000, 1624]
+
+
 def test_retries_stop_at_their_count_and_keep_the_best(monkeypatch: pytest.MonkeyPatch) -> None:
     calls = _fake_runs(monkeypatch, [[0, 0, 0, 0, -1, -1, -1, -1], [0] * 5 + [-1] * 3, [0] * 3 + [-1] * 5])
     frames = [(i, np.zeros((240, 320), np.uint8)) for i in range(8)]
@@ -349,9 +359,14 @@ def test_a_run_that_cannot_beat_the_best_stops_feeding() -> None:
 
 def test_retry_settings_alternate_more_and_fewer_features() -> None:
     p = {**O.DEFAULTS, "n_features": 1000}
-    assert O._retry_settings(p, 0) is p
-    assert [O._retry_settings(p, j)["n_features"] for j in range(1, 6)] == [1250, 800, 1500, 650, 1250]
-    assert O._retry_settings({**p, "n_features": 100}, 4)["n_features"] == 100  # never below 100
+    assert O._retry_settings(p, 0, 640, 480) is p
+    got = [O._retry_settings(p, j, 640, 480)["n_features"] for j in range(1, 6)]
+    assert got == [1250, 800, 1500, 650, 1250]
+    assert O._retry_settings({**p, "n_features": 100}, 4, 320, 240)["n_features"] == 100  # never below 100
+    # Larger frames: the factors times sqrt(960 * 540 / (640 * 480)) = 1.299
+    got = [O._retry_settings(p, j, 960, 540)["n_features"] for j in range(1, 5)]
+    assert got == [1624, 1039, 1949, 844]
+    assert O._retry_settings(p, 0, 960, 540)["n_features"] == 1000  # the first attempt keeps its count
 
 
 def _screw(frames: NDArray[np.int64]) -> NDArray[np.float64]:

@@ -696,3 +696,16 @@ def test_poses_the_kinematics_fit_badly_are_tracked_again(
         params = E.EstimateParams(backend="orbslam3", bridge_lost=False, kinematic_retry_cost=cost)
         assert "kinematic_retry" not in E.run_estimate(interim, params, tmp_path / out).cameras["tip"]
         assert len(calls) == 1
+
+
+def test_kinematic_retry_features_follow_the_runs_and_the_frame_size() -> None:
+    import softpipe.stages.estimate as E
+
+    params = E.EstimateParams(backend="orbslam3")
+    one = {"backend_info": {"runs": {"count": 1, "frame_size": [640, 480]}}}
+    two = {"backend_info": {"runs": {"count": 2, "frame_size": [640, 480]}}}
+    large = {"backend_info": {"runs": {"count": 1, "frame_size": [960, 540]}}}
+    assert E._retry_overrides(params, one) == {"n_features": 1250, "retries": 0, "runs": 1}
+    assert E._retry_overrides(params, two)["n_features"] == 800  # the retry after the backend's own
+    assert E._retry_overrides(params, large)["n_features"] == 1624  # 1250 * sqrt(960 * 540 / 307200)
+    assert E._retry_overrides(params, {})["n_features"] == 1250  # a backend that records no size

@@ -170,11 +170,22 @@ def pace_overlap(p: Mapping[str, Any]) -> tuple[float, float | None]:
 #: at frame 14; in the paper-sim studies a 1250-feature retry was the run kept in 18-28 of 63 trials
 #: (docs/slam-backends.md, docs/results.md).
 RETRY_FEATURE_FACTORS = (1.25, 0.8, 1.5, 0.65)
+#: On frames larger than this, a retry's factor is multiplied by the square root of the area ratio
+#: (the frames' linear size; 1.3 at 960x540, the SLAM size of 1080p videos): the same features spread
+#: over more pixels. On the throughput clip at 960x540, of the runs lost at the first attempt the
+#: 1250-feature retry tracked 3 of 9 again; retries of 1625-2125 features (after first attempts of
+#: 1300-1700) tracked 8 of 8. A first attempt with more features did track the clip more often
+#: (12 of 20 against 7 of 16), but worsened the lab trials' trajectory 1 (docs/results.md): the
+#: first attempt keeps ``n_features``; only a camera already lost pays for the larger search.
+RETRY_REFERENCE_PIXELS = 640 * 480
 
 
-def retry_n_features(n_features: int, j: int) -> int:
-    """ORB features of retry ``j`` (1-based) of a camera tracked with ``n_features``."""
+def retry_n_features(n_features: int, j: int, width: int | None = None, height: int | None = None) -> int:
+    """ORB features of retry ``j`` (1-based) of a camera tracked with ``n_features`` (on frames of
+    ``width`` x ``height``, where given: see :data:`RETRY_REFERENCE_PIXELS`)."""
     factor = RETRY_FEATURE_FACTORS[(j - 1) % len(RETRY_FEATURE_FACTORS)]
+    if width and height:
+        factor *= max(1.0, math.sqrt(int(width) * int(height) / RETRY_REFERENCE_PIXELS))
     return max(100, round(int(n_features) * factor))
 
 
@@ -542,11 +553,12 @@ def _read_euroc(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     return rows[:, 0] * 1e-9, T
 
 
-def _retry_settings(p: dict[str, Any], j: int) -> dict[str, Any]:
-    """The parameters of retry ``j`` (1-based; <= 0: the plain run): another ``n_features``."""
+def _retry_settings(p: dict[str, Any], j: int, width: int, height: int) -> dict[str, Any]:
+    """The parameters of retry ``j`` (1-based; <= 0: the plain run) on ``width`` x ``height`` frames:
+    another ``n_features``."""
     if j <= 0:
         return p
-    return {**p, "n_features": retry_n_features(int(p["n_features"]), j)}
+    return {**p, "n_features": retry_n_features(int(p["n_features"]), j, width, height)}
 
 
 def _misses(track: CameraTrack) -> int:
@@ -845,7 +857,7 @@ class OrbSlam3Backend:
         retry_note = ""
         while True:
             j = len(results) - runs + 1  # retry number (<= 0: one of the plain runs)
-            run_p = _retry_settings(p, j)
+            run_p = _retry_settings(p, j, width, height)
             text = settings_text if j <= 0 else settings_yaml(width, height, K, dist, run_p, model)
             # A retry that has missed more frames than the best run cannot beat it: it is stopped.
             most_misses = min((_misses(r) for r in results), default=None) if j > 0 else None
@@ -897,6 +909,7 @@ class OrbSlam3Backend:
             "tracked_fraction_spread": float(np.max(fractions) - np.min(fractions)),
             "tracked_fraction_from_start": [_tracked_from_start(r, start) for r in results],
             "settings": settings,
+            "frame_size": [int(width), int(height)],  # the frames tracked (a retry's features follow it)
             "stopped_early": [bool(r.info.get("stopped_early", False)) for r in results],
             "retries_used": max(0, len(results) - runs),
             "retry_below": float(p["retry_below"]),

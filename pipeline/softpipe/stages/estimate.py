@@ -690,9 +690,11 @@ def _retry_overrides(params: EstimateParams, info: dict[str, Any]) -> dict[str, 
     """ORB-SLAM3 parameters for a kinematic retry: the next feature count after the runs already made."""
     from softpipe.slam.orbslam3 import DEFAULTS, retry_n_features
 
-    runs = int(((info.get("backend_info") or {}).get("runs") or {}).get("count", 1))
+    runs_info = (info.get("backend_info") or {}).get("runs") or {}
+    runs = int(runs_info.get("count", 1))
     n0 = int(params.orbslam3.get("n_features", DEFAULTS["n_features"]))
-    return {"n_features": retry_n_features(n0, runs), "retries": 0, "runs": 1}
+    size = runs_info.get("frame_size") or (None, None)  # as the backend's own retries scale it
+    return {"n_features": retry_n_features(n0, runs, *size), "retries": 0, "runs": 1}
 
 
 def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> EstimateResult:
