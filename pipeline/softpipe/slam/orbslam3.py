@@ -1006,8 +1006,7 @@ class OrbSlam3Backend:
                         events.extend(map_log)
                         t_off = (mapped["frames"] + _MAP_GAP_FRAMES) / fps
                         timings["map_s"] = time.perf_counter() - t0
-                    reloc = p["relocalize_s"]
-                    clock = LostClock(fps, t_off, None if reloc is None else float(reloc))
+                    clock = LostClock(fps, t_off, p["relocalize_s"])
                     t0 = time.perf_counter()
                     for i, gray in frames:
                         if most_misses is not None and misses > most_misses:
