@@ -9,6 +9,7 @@ Each wall is a plane, so every frame is an exact per-pixel projective mapping (c
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -653,7 +654,7 @@ def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
 def test_a_camera_lost_for_longer_than_orbslam3_waits_is_relocalised_in_its_map() -> None:
     """25 calibration + 75 bending frames, 4 s of blank frames (tracking lost), then the first 20
     bending frames again: tracked in the map of the trajectory start, where ORB-SLAM3's own 3 s rule
-    (``relocalize_s: null``) has started a new map by then and cannot track them."""
+    (``relocalize_s: null``) has started a new map (or reset its map) by then and cannot track them."""
     intr = intrinsics(320, 240)
     poses = bending_trajectory(n_calib=25, n_traj=75, A=0.05)
     images = [render(T, intr) for T in poses]
@@ -676,7 +677,10 @@ def test_a_camera_lost_for_longer_than_orbslam3_waits_is_relocalised_in_its_map(
     path = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
     assert np.sqrt(np.mean(err**2)) < 0.15 * path, (np.sqrt(np.mean(err**2)), path)
     own = tracks[None]
-    assert any(e["frame"] >= 100 and "new map" in e["event"] for e in own.info["maps"]), own.info["maps"]
+    # ORB-SLAM3 gives its map up: a new map, or a reset of the active one when it holds fewer than
+    # 10 keyframes (its Tracking::Track rule; the first pass makes about that many, so either occurs).
+    gave_up = [e for e in own.info["maps"] if e["frame"] >= 100 and re.search("new map|Reseting", e["event"])]
+    assert gave_up, own.info["maps"]
     assert np.mean(own.state[back] == "ok") < 0.2, "".join(s[0] for s in own.state)
 
 
