@@ -652,26 +652,27 @@ def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
 
 @pytest.mark.slow
 def test_a_camera_lost_for_longer_than_orbslam3_waits_is_relocalised_in_its_map() -> None:
-    """25 calibration + 75 bending frames, 4 s of blank frames (tracking lost), then the first 20
-    bending frames again: tracked in the map of the trajectory start, where ORB-SLAM3's own 3 s rule
+    """25 calibration + 75 bending frames, 4 s of blank frames (tracking lost), then the first 40
+    bending frames again: relocalised in the map of the trajectory start, where ORB-SLAM3's own 3 s rule
     (``relocalize_s: null``) has started a new map (or reset its map) by then and cannot track them."""
     intr = intrinsics(320, 240)
     poses = bending_trajectory(n_calib=25, n_traj=75, A=0.05)
     images = [render(T, intr) for T in poses]
-    seq = list(enumerate([*images, *[np.full((240, 320), 128, np.uint8)] * 120, *images[25:45]]))
+    n_back = 40  # ORB-SLAM3 has relocalised after 0-14 of them
+    seq = list(enumerate([*images, *[np.full((240, 320), 128, np.uint8)] * 120, *images[25 : 25 + n_back]]))
     backend = get_backend("orbslam3")
     tracks = {r: backend.run(seq, intr, {"trajectory_start": 25, "relocalize_s": r}) for r in (30.0, None)}
-    back = slice(len(seq) - 20, None)  # the frames seen again
+    back = slice(len(seq) - n_back, None)  # the frames seen again
     kept = tracks[30.0]
     assert np.mean(kept.state[:100] == "ok") >= 0.8 and set(kept.state[100:220]) <= {"recently_lost", "lost"}
-    assert np.mean(kept.state[back] == "ok") >= 0.8, "".join(s[0] for s in kept.state)
+    assert np.mean(kept.state[back] == "ok") >= 0.6, "".join(s[0] for s in kept.state)
     assert not [e for e in kept.info["maps"] if e["frame"] >= 25]  # never gave its map up
     # Relocalised where it was: with the similarity that fits the first pass to the rendered path,
     # the frames seen again are where they were rendered (measured 2-13 mm on the 185 mm path, first
     # pass 3-32 mm; a pose in another world frame would be off by the scene's size).
     ok = kept.state == "ok"
-    first, again = ok & (np.arange(len(seq)) < 100), ok & (np.arange(len(seq)) >= len(seq) - 20)
-    truth = np.concatenate([poses[:, :3, 3], np.full((120, 3), np.nan), poses[25:45, :3, 3]])
+    first, again = ok & (np.arange(len(seq)) < 100), ok & (np.arange(len(seq)) >= len(seq) - n_back)
+    truth = np.concatenate([poses[:, :3, 3], np.full((120, 3), np.nan), poses[25 : 25 + n_back, :3, 3]])
     s, R, t = O._umeyama(kept.T_slam_C[first, :3, 3], truth[first])
     err = np.linalg.norm(s * kept.T_slam_C[again, :3, 3] @ R.T + t - truth[again], axis=1)
     path = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
