@@ -171,6 +171,59 @@ def test_iter_frames_gray_content_and_index(written: tuple[Path, np.ndarray]) ->
         assert abs(float(img.mean()) - float(src.mean())) < 2.0  # lossy, but levels are 8 apart
 
 
+def _noise_video(path: Path, pix_fmt: str, n: int = 6) -> Path:
+    """H.264 frames of noise over the whole 0-255 range, encoded in ``pix_fmt``."""
+    rng = np.random.default_rng(5)
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream("libx264", rate=30)
+        stream.width, stream.height, stream.pix_fmt = 96, 64, pix_fmt
+        for _ in range(n):
+            rgb = rng.integers(0, 256, (64, 96, 3), dtype=np.uint8)
+            out.mux(stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(format=pix_fmt)))
+        out.mux(stream.encode(None))
+    return path
+
+
+def _reformatted_gray(path: Path) -> list[np.ndarray]:
+    """Gray frames by PyAV's reformat (libswscale), frame by frame."""
+    with av.open(str(path)) as container:
+        return [f.to_ndarray(format="gray") for f in container.decode(video=0)]
+
+
+@pytest.mark.parametrize("pix_fmt", ["yuv420p", "yuvj420p", "yuv444p"])
+def test_gray_frames_equal_libswscale_gray(tmp_path: Path, pix_fmt: str) -> None:
+    path = _noise_video(tmp_path / f"{pix_fmt}.mp4", pix_fmt)
+    got = [img for _, img in iter_frames(path)]
+    want = _reformatted_gray(path)
+    assert len(got) == len(want) == 6
+    assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+    with av.open(str(path)) as container:
+        frame = next(container.decode(video=0))
+        plane = frame.planes[0]
+        rows = np.frombuffer(plane, np.uint8, count=frame.height * plane.line_size)
+        luma = rows.reshape(frame.height, plane.line_size)[:, : frame.width]
+    # Limited-range luma (16-235) is stretched to 0-255; full range (yuvj) is the Y plane itself.
+    assert np.array_equal(luma, want[0]) == (pix_fmt == "yuvj420p")
+
+
+def test_gray_frames_of_the_pi_stream_equal_libswscale_gray(shared_data: Path) -> None:
+    path = shared_data / RASPIVID
+    got = [img for _, img in iter_frames(path, stop=12)]
+    want = _reformatted_gray(path)[:12]
+    assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+
+
+def test_gray_table_that_disagrees_with_libswscale_is_not_used(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from softpipe.sources import video
+
+    path = _noise_video(tmp_path / "limited.mp4", "yuv420p")
+    monkeypatch.setattr(video, "_swscale_gray_table", lambda fmt, rng: np.arange(256, dtype=np.uint8))
+    got = [img for _, img in iter_frames(path)]
+    assert all(np.array_equal(a, b) for a, b in zip(got, _reformatted_gray(path), strict=True))
+
+
 def test_iter_frames_bgr_scale_and_range(written: tuple[Path, np.ndarray]) -> None:
     path, _ = written
     got = list(iter_frames(path, gray=False, scale=(32, 24), start=5, stop=9, threads=2))

@@ -437,9 +437,71 @@ def _check_range(start: int, stop: int | None) -> None:
         raise ArgumentError(f"stop: expected None or an integer >= start ({start}), found {stop!r}")
 
 
-def _to_array(frame: av.VideoFrame, gray: bool, size: tuple[int, int] | None) -> Uint8Array:
-    # PyAV's reformat (libswscale) does the colour conversion: for gray it only copies the Y plane.
-    img = _u8(frame.to_ndarray(format="gray" if gray else "bgr24"))
+#: Pixel formats whose first plane is 8-bit luma, one byte a pixel (``_GrayLUT``'s fast path).
+_LUMA_FORMATS = frozenset(
+    {"yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21", "gray"}
+)
+
+
+class _GrayLUT:
+    """Gray images of a stream's frames, as PyAV's ``to_ndarray(format="gray")`` gives them, faster.
+
+    libswscale's YUV-to-gray conversion maps each luma value on its own (limited-range luma, 16-235,
+    is stretched to 0-255), but costs 1.8 ms a 960x540 frame through PyAV's reformat; a lookup table
+    over the Y plane, applied by OpenCV, takes 0.16 ms. No library call reads the Y plane through a
+    table, hence this class. The table is libswscale's own answer for the 256 luma values, in a
+    probe frame of the stream's pixel format and colour range; it is checked against the reformat
+    on the stream's first frame, and any mismatch (or another pixel format) keeps the reformat for
+    the whole stream.
+    """
+
+    def __init__(self) -> None:
+        self.key: tuple[str, int] | None = None
+        self.lut: Uint8Array | None = None
+
+    def __call__(self, frame: av.VideoFrame) -> Uint8Array:
+        key = (frame.format.name, int(frame.color_range))
+        if key != self.key:
+            self.key, self.lut = key, None
+            if key[0] in _LUMA_FORMATS:
+                lut = _swscale_gray_table(key[0], key[1])
+                reference = _u8(frame.to_ndarray(format="gray"))
+                if np.array_equal(self._apply(frame, lut), reference):
+                    self.lut = lut
+                return reference
+        if self.lut is None:
+            return _u8(frame.to_ndarray(format="gray"))
+        return self._apply(frame, self.lut)
+
+    @staticmethod
+    def _apply(frame: av.VideoFrame, lut: Uint8Array) -> Uint8Array:
+        plane = frame.planes[0]
+        rows = np.frombuffer(memoryview(plane), np.uint8, count=frame.height * plane.line_size)
+        luma = rows.reshape(frame.height, plane.line_size)[:, : frame.width]
+        return _u8(cv2.LUT(luma, lut))
+
+
+def _swscale_gray_table(pix_fmt: str, color_range: int) -> Uint8Array:
+    """(256,) libswscale's gray value for each luma value of ``pix_fmt`` frames in ``color_range``."""
+    probe = av.VideoFrame(256, 2, pix_fmt)
+    probe.color_range = color_range
+    luma = probe.planes[0]
+    values = np.zeros((2, luma.line_size), np.uint8)
+    values[:, :256] = np.arange(256, dtype=np.uint8)
+    luma.update(values.tobytes())
+    for chroma in probe.planes[1:]:  # neutral chroma (not read for gray)
+        chroma.update(np.full(chroma.buffer_size, 128, np.uint8).tobytes())
+    return _u8(np.ascontiguousarray(probe.to_ndarray(format="gray")[0, :256]))
+
+
+def _to_array(
+    frame: av.VideoFrame, gray: bool, size: tuple[int, int] | None, to_gray: _GrayLUT | None = None
+) -> Uint8Array:
+    # PyAV's reformat (libswscale) does the colour conversion (gray: through ``to_gray`` when given).
+    if gray:
+        img = to_gray(frame) if to_gray is not None else _u8(frame.to_ndarray(format="gray"))
+    else:
+        img = _u8(frame.to_ndarray(format="bgr24"))
     return img if size is None else _u8(cv2.resize(img, size, interpolation=cv2.INTER_AREA))
 
 
@@ -502,12 +564,13 @@ def _decode(
         else:
             stream.thread_type = threads.upper()
         i = 0
+        to_gray = _GrayLUT() if gray else None
         try:
             for frame in container.decode(stream):
                 if stop is not None and i >= stop:
                     break
                 if i >= start:
-                    yield i, _to_array(frame, gray, size)
+                    yield i, _to_array(frame, gray, size, to_gray)
                 i += 1
         except av.error.FFmpegError as err:
             raise VideoError(f"{path}: decoding failed at frame {i}: {err}") from err
