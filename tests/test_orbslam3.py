@@ -282,10 +282,25 @@ def _fake_runs(monkeypatch: pytest.MonkeyPatch, segments: list[list[int]]) -> li
     tracks = iter([_assemble(seg, 2) for seg in segments])
 
     def run_once(
-        self: object, frames: object, w: int, h: int, text: str, p: dict, most: object = None
+        self: object,
+        frames: object,
+        w: int,
+        h: int,
+        text: str,
+        p: dict,
+        most: object = None,
+        hopeless: object = None,
     ) -> Any:
         fed = [i for i, _ in frames]  # type: ignore[attr-defined]
-        calls.append({"fed": fed, "n_features": p["n_features"], "text": text, "most_misses": most})
+        calls.append(
+            {
+                "fed": fed,
+                "n_features": p["n_features"],
+                "text": text,
+                "most_misses": most,
+                "hopeless": hopeless,
+            }
+        )
         return next(tracks)
 
     monkeypatch.setattr(O.OrbSlam3Backend, "_run_once", run_once)
@@ -356,6 +371,60 @@ def test_a_run_that_cannot_beat_the_best_stops_feeding() -> None:
     whole = backend._run_once(iter(frames), 320, 240, text, {**p, "pace": "none"})
     assert len(whole) == 12 and whole.info["stopped_early"] is False
     assert set(whole.state.tolist()) == {"not_initialized"}
+
+
+def test_a_run_below_retry_below_for_good_reads_the_rest_without_feeding_it() -> None:
+    # Blank frames never initialise: every frame is a miss. With the bound 2, and one miss that the
+    # initialisation could still have made ok, the fourth is the last frame fed; the other eight are
+    # still read (a retry replays them) and are lost, unfed.
+    read: list[int] = []
+
+    def frames() -> Any:
+        for i in range(12):
+            read.append(i)
+            yield i, np.zeros((240, 320), np.uint8)
+
+    p = O._check(O.check_params(O.NAME, {}, O.DEFAULTS))
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    text = O.settings_yaml(320, 240, K, np.zeros(4), p)
+    tr = O.OrbSlam3Backend()._run_once(frames(), 320, 240, text, {**p, "pace": "none"}, None, 2)
+    assert read == list(range(12)) and tr.frame.tolist() == list(range(12))
+    assert tr.state.tolist() == ["not_initialized"] * 4 + ["lost"] * 8
+    assert tr.info["stopped_below"] == {"frame": 4, "misses_from_start": 4}
+    assert tr.info["stopped_early"] is False and np.isnan(tr.T_slam_C[3:]).all()
+
+
+def test_misses_that_keep_a_run_below_retry_below() -> None:
+    p = O._check(O.check_params(O.NAME, {"trajectory_start": 59, "frames_total": 178}, O.DEFAULTS))
+    assert O._hopeless_misses(p, 640, 480) == 5  # 119 frames from the start: 5.95 may be missed
+    assert O._hopeless_misses({**p, "stride": 2}, 640, 480) == 3  # frames 59, 61, ..., 177: 60
+    assert O._hopeless_misses({**p, "retry_below": 0.5}, 640, 480) == 59
+    assert O._hopeless_misses({**p, "frames_total": None}, 640, 480) is None  # length unknown
+    assert O._hopeless_misses({**p, "frames_total": 59}, 640, 480) is None  # nothing after the start
+    # 178 frames of 960x540 are 92 MB: with 50 MB held at most there is no retry to stop for.
+    assert O._hopeless_misses({**p, "retry_memory_mb": 50}, 960, 540) is None
+    for bad in (-1, 2.5, True, "178"):
+        with pytest.raises(ArgumentError, match="frames_total: found"):
+            O._check(O.check_params(O.NAME, {"frames_total": bad}, O.DEFAULTS))
+
+
+def test_only_a_run_that_a_retry_follows_stops_below_retry_below(monkeypatch: pytest.MonkeyPatch) -> None:
+    # 8 frames from frame 2 on: 6, of which 5 % (0.3) may be missed: the first miss stops a run.
+    segs = [[0, 0, 0, 0, -1, -1, -1, -1], [0] * 5 + [-1] * 3, [0] * 3 + [-1] * 5]
+    calls = _fake_runs(monkeypatch, segs)
+    frames = [(i, np.zeros((240, 320), np.uint8)) for i in range(8)]
+    params = {"trajectory_start": 2, "retries": 2, "frames_total": 8}
+    O.OrbSlam3Backend().run(frames, intrinsics(320, 240), params)
+    assert [c["hopeless"] for c in calls] == [0, 0, None]  # the last retry goes to the end
+    calls = _fake_runs(monkeypatch, segs[:1])
+    O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {**params, "retries": 0})
+    assert [c["hopeless"] for c in calls] == [None]  # no retry to follow
+    calls = _fake_runs(monkeypatch, [[0] * 8, segs[0]])
+    O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {**params, "runs": 2, "retries": 1})
+    assert [c["hopeless"] for c in calls] == [None, None]  # the first run reached retry_below
+    calls = _fake_runs(monkeypatch, [segs[0], segs[1], [0] * 8])
+    O.OrbSlam3Backend().run(frames, intrinsics(320, 240), {**params, "runs": 2, "retries": 1})
+    assert [c["hopeless"] for c in calls] == [None, 0, None]  # plain runs before the last go to the end
 
 
 def test_retry_settings_alternate_more_and_fewer_features() -> None:

@@ -508,18 +508,19 @@ def test_segment_lambdas_follow_the_length_or_the_number_given() -> None:
         EstimateParams(lambda_R=0.0)
 
 
-def test_orbslam3_is_given_the_trajectory_start_rate_and_calibration_length() -> None:
+def test_orbslam3_is_given_the_trajectory_start_rate_calibration_length_and_frame_count() -> None:
     from softpipe.stages.estimate import EstimateParams, _backend_params
 
     t_ns = np.arange(5, dtype=np.int64) * 33_000_000
     group = _backend_params(EstimateParams(), "tip", t_ns, 60, 30.0, 0.05)
-    assert group == {"trajectory_start": 60, "fps": 30.0, "calibration_baseline_m": 0.05}
+    assert group == {"trajectory_start": 60, "fps": 30.0, "calibration_baseline_m": 0.05, "frames_total": 5}
     # what params.yaml sets wins
     own = EstimateParams(orbslam3={"calibration_baseline_m": 0.1, "fps": 25.0})
     assert _backend_params(own, "tip", t_ns, 60, 30.0, 0.05) == {
         "trajectory_start": 60,
         "fps": 25.0,
         "calibration_baseline_m": 0.1,
+        "frames_total": 5,
     }
     assert _backend_params(EstimateParams(), "tip", t_ns, 0, 30.0)["calibration_baseline_m"] is None
     # The trial's map video, unless turned off; only ORB-SLAM3 takes one.

@@ -117,6 +117,10 @@ DEFAULTS: dict[str, Any] = {
     # 2 x 63 paper-sim trials a second retry (0.8x features) added no trial tracked >= 95 %.
     "retries": 1,
     "retry_below": 0.95,
+    # Frames in the camera's video (filled in by the estimate stage; null: unknown). With it, a run
+    # that a retry will follow once it ends below retry_below stops feeding ORB-SLAM3 as soon as it
+    # has missed too many frames from trajectory_start on to reach it (see _hopeless_misses).
+    "frames_total": None,
     # Frames held in memory for the retries (grayscale), at most this many MB; a longer video is
     # tracked once and estimate.json says why.
     "retry_memory_mb": 2048,
@@ -354,6 +358,11 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
             raise ArgumentError(f"estimate.orbslam3.{key}: found {value!r}; expected 0..1 ({off}) or 'auto'")
     if not 0.0 <= float(p["retry_below"]) <= 1.0:
         raise ArgumentError(f"estimate.orbslam3.retry_below: found {p['retry_below']}; expected 0..1")
+    total = p["frames_total"]
+    if total is not None and (isinstance(total, bool) or not isinstance(total, int) or total < 0):
+        raise ArgumentError(
+            f"estimate.orbslam3.frames_total: found {total!r}; expected a frame count >= 0 or null"
+        )
     if int(p["min_th_fast"]) > int(p["ini_th_fast"]):
         raise ArgumentError(
             f"estimate.orbslam3.min_th_fast: found {p['min_th_fast']} > ini_th_fast {p['ini_th_fast']}; "
@@ -559,6 +568,25 @@ def _retry_settings(p: dict[str, Any], j: int, width: int, height: int) -> dict[
     if j <= 0:
         return p
     return {**p, "n_features": retry_n_features(int(p["n_features"]), j, width, height)}
+
+
+def _hopeless_misses(p: dict[str, Any], width: int, height: int) -> int | None:
+    """Misses from the trajectory start on after which a run cannot reach ``retry_below``.
+
+    With ``frames_total`` frames, ``stride`` and ``trajectory_start``, N frames at or after the start
+    are fed; a run that has missed more than ``(1 - retry_below) * N`` of them ends below
+    ``retry_below`` whatever it does next (from the start on, only the first frame of the pair ORB-SLAM3
+    initialised on can become ``ok`` after the run, which ``_run_once`` allows for).
+    None: no such bound (frames_total unknown, no frame after the start, or the frames would not all
+    be held for the retry, so the run is the only one).
+    """
+    total, start, stride = p["frames_total"], int(p["trajectory_start"]), int(p["stride"])
+    if total is None or int(total) <= start:
+        return None
+    if int(total) * width * height > float(p["retry_memory_mb"]) * 1e6:
+        return None
+    after = (int(total) - 1 - start) // stride + 1
+    return math.floor((1.0 - float(p["retry_below"])) * after)
 
 
 def _misses(track: CameraTrack) -> int:
@@ -852,6 +880,7 @@ class OrbSlam3Backend:
         keep = runs > 1 or retries or wide.skipped  # frames fed again: runs, retries, wide-start fallback
         held = _HeldFrames(wide.frames(), float(p["retry_memory_mb"]) * 1e6 if keep else 0.0)
         too_long = f"the frames exceed retry_memory_mb ({p['retry_memory_mb']} MB held at most)"
+        hopeless_misses = _hopeless_misses(p, width, height)
         results: list[CameraTrack] = []
         settings: list[dict[str, Any]] = []
         retry_note = ""
@@ -859,10 +888,16 @@ class OrbSlam3Backend:
             j = len(results) - runs + 1  # retry number (<= 0: one of the plain runs)
             run_p = _retry_settings(p, j, width, height)
             text = settings_text if j <= 0 else settings_yaml(width, height, K, dist, run_p, model)
-            # A retry that has missed more frames than the best run cannot beat it: it is stopped.
-            most_misses = min((_misses(r) for r in results), default=None) if j > 0 else None
+            # A retry that has missed more frames than the best whole run cannot beat it: it is stopped.
+            whole = [r for r in results if not r.info.get("stopped_early")]
+            most_misses = min((_misses(r) for r in whole), default=None) if j > 0 else None
+            # A run that a retry follows once it ends below retry_below (j < retries, every run so far
+            # below it) stops feeding once it can no longer reach it; its frames are still read (and
+            # held for the retry), as not tracked.
+            below = all(_tracked_from_start(r, start) < float(p["retry_below"]) for r in results)
+            hopeless = hopeless_misses if 0 <= j < retries and below else None
             t_run = time.perf_counter()
-            results.append(self._run_once(held.frames(), width, height, text, run_p, most_misses))
+            results.append(self._run_once(held.frames(), width, height, text, run_p, most_misses, hopeless))
             settings.append(
                 {"n_features": int(run_p["n_features"]), "retry": max(j, 0), "s": time.perf_counter() - t_run}
             )
@@ -894,7 +929,8 @@ class OrbSlam3Backend:
                 wide_runs.append(False)
                 wide.info["fallback"] = "not tracked at the trajectory start: tracked again with every frame"
         fractions = [float(np.mean(r.state == "ok")) if len(r) else 0.0 for r in results]
-        # A stopped retry had missed more frames than the best run: it never has the most ok frames.
+        # A stopped retry had missed more frames than the best run: it never has the most ok frames. A
+        # run stopped as below retry_below holds every frame (the last ones not tracked): it competes.
         best = max(
             range(len(results)),
             key=lambda i: (int(np.sum(results[i].state == "ok")), -int(results[i].info["map_segments"])),
@@ -911,6 +947,8 @@ class OrbSlam3Backend:
             "settings": settings,
             "frame_size": [int(width), int(height)],  # the frames tracked (a retry's features follow it)
             "stopped_early": [bool(r.info.get("stopped_early", False)) for r in results],
+            # the first frame a run read but did not feed, once it could no longer reach retry_below
+            "stopped_below": [r.info.get("stopped_below", {}).get("frame") for r in results],
             "retries_used": max(0, len(results) - runs),
             "retry_below": float(p["retry_below"]),
         }
@@ -947,8 +985,15 @@ class OrbSlam3Backend:
         settings_text: str,
         p: dict[str, Any],
         most_misses: int | None = None,
+        hopeless: int | None = None,
     ) -> CameraTrack:
-        """One ORB-SLAM3 run; it stops feeding once more than ``most_misses`` frames were not ok."""
+        """One ORB-SLAM3 run; it stops feeding once more than ``most_misses`` frames were not ok.
+
+        Once more than ``hopeless`` frames from the trajectory start on were not ok (one more while
+        no frame before the start has a pose), the run can no longer reach ``retry_below``: the
+        frames after are read (so that they are held for the retry) but not fed, and are ``lost``
+        in the track (``info["stopped_below"]``).
+        """
         import pyorbslam3
 
         fps = float(p["fps"])
@@ -987,6 +1032,11 @@ class OrbSlam3Backend:
                 seg = 0
                 misses = 0
                 stopped = False
+                missed_after = 0  # not ok from the trajectory start on
+                # Until a frame before the start has a pose, one of those misses may still become ok:
+                # the first frame of the pair ORB-SLAM3 initialised on (posed from the keyframe export).
+                promotable = 1
+                unfed: list[int] = []  # read after the run could no longer reach retry_below
                 pacing: dict[str, Any] = {}
                 pacer = make_pacer(
                     str(p["pace"]),
@@ -1012,10 +1062,15 @@ class OrbSlam3Backend:
                         if most_misses is not None and misses > most_misses:
                             stopped = True
                             break
-                        if idx and i <= idx[-1]:
+                        last = unfed[-1] if unfed else idx[-1] if idx else None
+                        if last is not None and i <= last:
                             raise ArgumentError(
-                                f"{NAME}: frame {i} after frame {idx[-1]}; expected increasing frames"
+                                f"{NAME}: frame {i} after frame {last}; expected increasing frames"
                             )
+                        if hopeless is not None and missed_after - promotable > hopeless:
+                            unfed.append(i)
+                            heartbeat()
+                            continue
                         pacer.before()
                         # Before the trajectory start a new map may still hold it: ORB-SLAM3's own rule.
                         res = slam.track_monocular(gray, clock.stamp(i, lost and i > start))
@@ -1042,6 +1097,9 @@ class OrbSlam3Backend:
                                 states[-1] = "lost"
                                 segment[-1] = -1
                         misses += states[-1] != "ok"
+                        missed_after += i >= start and states[-1] != "ok"
+                        if i < start and states[-1] in ("ok", "recently_lost"):
+                            promotable = 0
                     timings["track_s"] = time.perf_counter() - t0
                     pacing = pacer.info()
                 finally:
@@ -1071,6 +1129,12 @@ class OrbSlam3Backend:
             fed, fed_frames = np.asarray(clock.fed), np.asarray(idx, np.int64)  # one per frame fed
             t_exp, T_exp = to_frame_clock(t_exp - t_off, T_exp, fed, fed_frames, fps)
             t_kf, T_kf = to_frame_clock(t_kf - t_off, T_kf, fed, fed_frames, fps)
+        if unfed:  # read, not fed: not tracked
+            idx.extend(unfed)
+            states.extend(["lost"] * len(unfed))
+            poses.extend([np.full((4, 4), np.nan)] * len(unfed))
+            points.extend([0] * len(unfed))
+            segment.extend([-1] * len(unfed))
         return self._assemble(
             np.asarray(idx, np.int64),
             states,
@@ -1091,6 +1155,9 @@ class OrbSlam3Backend:
             pacing=pacing,
             mapped=mapped,
             depths=depths,
+            stopped_below=(
+                {"frame": int(unfed[0]), "misses_from_start": int(missed_after)} if unfed else None
+            ),
         )
 
     def _assemble(
@@ -1114,6 +1181,7 @@ class OrbSlam3Backend:
         pacing: dict[str, Any] | None = None,
         mapped: dict[str, Any] | None = None,
         depths: dict[int, float] | None = None,
+        stopped_below: dict[str, int] | None = None,
     ) -> CameraTrack:
         n = len(frame)
         depths = depths or {}
@@ -1201,6 +1269,7 @@ class OrbSlam3Backend:
             "refine": info_refine,
             "log_tail": log_tail,
             "stopped_early": stopped,  # a retry stopped once it could no longer beat the best run
+            **({"stopped_below": stopped_below} if stopped_below else {}),
             "pace": pacing or {},
             "map_video": mapped or {"used": False},
             # frames (ok when tracked; the kept map's are those ok in the returned track) and the

@@ -198,9 +198,10 @@ def _backend_params(
     """The backend's parameter group, completed with what the trial knows.
 
     ORB-SLAM3 and COLMAP keep the map holding the trajectory start (``trajectory_start`` = t0)
-    and ORB-SLAM3 spaces keyframes by the camera rate (``fps``, from the video's timestamps) and
-    starts its map across the calibration move of ``calibration_baseline_m`` in near scenes; all
-    are filled in unless params.yaml sets them. A replayed trajectory file is stamped on the
+    and ORB-SLAM3 spaces keyframes by the camera rate (``fps``, from the video's timestamps),
+    starts its map across the calibration move of ``calibration_baseline_m`` in near scenes and
+    knows the video's length (``frames_total``, to stop a run that can no longer reach its retry
+    threshold); all are filled in unless params.yaml sets them. A replayed trajectory file is stamped on the
     camera clock (video PTS or the timestamps file), as an external SLAM run on the same video
     writes it.
     """
@@ -220,6 +221,7 @@ def _backend_params(
     if params.backend == "orbslam3":
         group.setdefault("fps", float(fps))
         group.setdefault("calibration_baseline_m", baseline_m)
+        group.setdefault("frames_total", len(t_camera_ns))
         if params.use_map_video and map_video is not None:
             group.setdefault("map_video", str(map_video))
     return group
