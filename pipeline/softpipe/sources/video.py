@@ -460,15 +460,16 @@ class _GrayLUT:
         self.lut: Uint8Array | None = None
 
     def __call__(self, frame: av.VideoFrame) -> Uint8Array:
-        key = (frame.format.name, int(frame.color_range))
+        color_range = getattr(frame, "color_range", None)  # not in every PyAV release softpipe takes
+        key = (frame.format.name, -1 if color_range is None else int(color_range))
         if key != self.key:
             self.key, self.lut = key, None
-            if key[0] in _LUMA_FORMATS:
+            reference = _u8(frame.to_ndarray(format="gray"))
+            if key[0] in _LUMA_FORMATS and color_range is not None:
                 lut = _swscale_gray_table(key[0], key[1])
-                reference = _u8(frame.to_ndarray(format="gray"))
                 if np.array_equal(self._apply(frame, lut), reference):
                     self.lut = lut
-                return reference
+            return reference
         if self.lut is None:
             return _u8(frame.to_ndarray(format="gray"))
         return self._apply(frame, self.lut)
