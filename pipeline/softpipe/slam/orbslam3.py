@@ -888,9 +888,10 @@ class OrbSlam3Backend:
             j = len(results) - runs + 1  # retry number (<= 0: one of the plain runs)
             run_p = _retry_settings(p, j, width, height)
             text = settings_text if j <= 0 else settings_yaml(width, height, K, dist, run_p, model)
-            # A retry that has missed more frames than the best whole run cannot beat it: it is stopped.
-            whole = [r for r in results if not r.info.get("stopped_early")]
-            most_misses = min((_misses(r) for r in whole), default=None) if j > 0 else None
+            # A retry that has missed more frames than the best run cannot beat it: it is stopped. (A
+            # run stopped so has missed more than that minimum, and one stopped below retry_below
+            # holds every frame: both count as they are.)
+            most_misses = min((_misses(r) for r in results), default=None) if j > 0 else None
             # A run that a retry follows once it ends below retry_below (j < retries, every run so far
             # below it) stops feeding once it can no longer reach it; its frames are still read (and
             # held for the retry), as not tracked.
