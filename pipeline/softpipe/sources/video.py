@@ -495,14 +495,9 @@ def _swscale_gray_table(pix_fmt: str, color_range: int) -> Uint8Array:
     return _u8(np.ascontiguousarray(probe.to_ndarray(format="gray")[0, :256]))
 
 
-def _to_array(
-    frame: av.VideoFrame, gray: bool, size: tuple[int, int] | None, to_gray: _GrayLUT | None = None
-) -> Uint8Array:
-    # PyAV's reformat (libswscale) does the colour conversion (gray: through ``to_gray`` when given).
-    if gray:
-        img = to_gray(frame) if to_gray is not None else _u8(frame.to_ndarray(format="gray"))
-    else:
-        img = _u8(frame.to_ndarray(format="bgr24"))
+def _to_array(frame: av.VideoFrame, to_gray: _GrayLUT | None, size: tuple[int, int] | None) -> Uint8Array:
+    # Gray through ``to_gray``; BGR (None) by PyAV's reformat (libswscale).
+    img = to_gray(frame) if to_gray is not None else _u8(frame.to_ndarray(format="bgr24"))
     return img if size is None else _u8(cv2.resize(img, size, interpolation=cv2.INTER_AREA))
 
 
@@ -571,7 +566,7 @@ def _decode(
                 if stop is not None and i >= stop:
                     break
                 if i >= start:
-                    yield i, _to_array(frame, gray, size, to_gray)
+                    yield i, _to_array(frame, to_gray, size)
                 i += 1
         except av.error.FFmpegError as err:
             raise VideoError(f"{path}: decoding failed at frame {i}: {err}") from err

@@ -201,9 +201,9 @@ def _backend_params(
     and ORB-SLAM3 spaces keyframes by the camera rate (``fps``, from the video's timestamps),
     starts its map across the calibration move of ``calibration_baseline_m`` in near scenes and
     knows the video's length (``frames_total``, to stop a run that can no longer reach its retry
-    threshold); all are filled in unless params.yaml sets them. A replayed trajectory file is stamped on the
-    camera clock (video PTS or the timestamps file), as an external SLAM run on the same video
-    writes it.
+    threshold); all are filled in unless params.yaml sets them. A replayed trajectory file is
+    stamped on the camera clock (video PTS or the timestamps file), as an external SLAM run on the
+    same video writes it.
     """
     if params.backend == "replay":
         if camera not in params.replay:
