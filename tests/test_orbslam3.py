@@ -399,6 +399,12 @@ def test_misses_that_keep_a_run_below_retry_below() -> None:
     assert O._hopeless_misses(p, 640, 480) == 5  # 119 frames from the start: 5.95 may be missed
     assert O._hopeless_misses({**p, "stride": 2}, 640, 480) == 3  # frames 59, 61, ..., 177: 60
     assert O._hopeless_misses({**p, "retry_below": 0.5}, 640, 480) == 59
+    # 10 frames from the start, retry_below 0.9: one miss still reaches it (9 / 10 = 0.9), though
+    # (1 - 0.9) * 10 is 0.9999999999999998 in floats; retry_below 0 and 1: all misses, none.
+    ten = {**p, "frames_total": 69}
+    assert O._hopeless_misses({**ten, "retry_below": 0.9}, 640, 480) == 1
+    assert O._hopeless_misses({**ten, "retry_below": 0.0}, 640, 480) == 10
+    assert O._hopeless_misses({**ten, "retry_below": 1.0}, 640, 480) == 0
     assert O._hopeless_misses({**p, "frames_total": None}, 640, 480) is None  # length unknown
     assert O._hopeless_misses({**p, "frames_total": 59}, 640, 480) is None  # nothing after the start
     # 178 frames of 960x540 are 92 MB: with 50 MB held at most there is no retry to stop for.

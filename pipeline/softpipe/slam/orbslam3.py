@@ -586,7 +586,13 @@ def _hopeless_misses(p: dict[str, Any], width: int, height: int) -> int | None:
     if int(total) * width * height > float(p["retry_memory_mb"]) * 1e6:
         return None
     after = (int(total) - 1 - start) // stride + 1
-    return math.floor((1.0 - float(p["retry_below"])) * after)
+    below = float(p["retry_below"])
+    # The most misses that still reach retry_below, by the retry rule's own division (ok / after,
+    # as _tracked_from_start computes it): (1 - retry_below) * after rounds either way in floats.
+    allowed = min(after, math.floor((1.0 - below) * after) + 1)
+    while allowed > 0 and (after - allowed) / after < below:
+        allowed -= 1
+    return allowed
 
 
 def _misses(track: CameraTrack) -> int:
