@@ -718,6 +718,8 @@ def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
     # overloaded; a wrong convention or a misplaced reference frame is off by 10 degrees or more.
     assert ang.max() < 5.0, ang.max()
     assert tr.info["timings"]["frames_per_s"] > 0 and tr.keyframe is not None and tr.keyframe.sum() >= 3
+    # its exports were forked once local mapping and loop closing had ended
+    assert tr.info["timings"]["threads_ended"] == 1.0
     # Fed as ORB-SLAM3's threads allowed (the default): its local mapping and loop closing threads
     # were found and worked while frames waited for them.
     pace = tr.info["pace"]

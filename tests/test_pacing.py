@@ -108,6 +108,29 @@ def test_started_by_watches_the_threads_started_meanwhile() -> None:
 
 
 @linux
+def test_wait_ended_returns_once_the_watched_threads_have_ended_and_not_before() -> None:
+    finish = threading.Event()
+
+    def work() -> None:
+        finish.wait()
+        _spin(0.05)  # still working a while after it was asked to end, as ORB-SLAM3's mapper
+
+    t = threading.Thread(target=work)
+    _, watch = ThreadWatch.started_by(t.start)
+    try:
+        assert watch.alive() == watch.tids == [t.native_id]
+        t0 = time.perf_counter()
+        assert not watch.wait_ended(0.05)  # asked nothing: it does not end
+        assert time.perf_counter() - t0 >= 0.05
+        finish.set()
+        assert watch.wait_ended(5.0)
+        assert not t.is_alive() and watch.alive() == []
+    finally:
+        finish.set()
+        t.join()
+
+
+@linux
 def test_the_mapper_pacer_waits_while_the_threads_work_and_not_after() -> None:
     with _watched(0.15) as (worker, watch):  # a "keyframe": 150 ms of work, picked up within 3 ms
         pacer = MapperPacer(watch, max_interval_s=2.0)

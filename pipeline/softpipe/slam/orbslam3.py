@@ -435,6 +435,13 @@ def _umeyama(
     return s, R, mu_d - s * R @ mu_s
 
 
+#: How long a run waits after ``System::Shutdown`` for ORB-SLAM3's local-mapping and loop-closing
+#: threads to end before its exports are forked. On the 640x480 throughput clip they ended 20-70 ms
+#: after it; forked at once, 1 export in 9 runs copied a mutex a thread still held and was killed
+#: after 3 s (:func:`_survives`).
+THREADS_END_S = 5.0
+
+
 def _survives(export: Any, path: Path, timeout_s: float = 3.0, attempts: int = 3) -> int:
     """Run one of ORB-SLAM3's trajectory exports in a forked child; the attempts it took, or 0.
 
@@ -445,8 +452,10 @@ def _survives(export: Any, path: Path, timeout_s: float = 3.0, attempts: int = 3
 
     ``System::Shutdown`` of ORB-SLAM3 1.0 asks local mapping and loop closing to finish but does
     not wait for them (that loop is commented out), so a fork right after it can copy a mutex one
-    of them holds: the child then waits forever. It is killed after ``timeout_s`` (an export
-    takes well under a second) and the export is forked again, by when the thread has let go.
+    of them holds: the child then waits forever. The caller waits for those threads to end first
+    (:data:`THREADS_END_S`); should one still run, the child is killed after ``timeout_s`` (an
+    export takes well under a second) and the export is forked again, by when the thread has let
+    go.
     """
     if not hasattr(os, "fork"):  # pragma: no cover - not POSIX
         export(str(path))
@@ -1112,6 +1121,9 @@ class OrbSlam3Backend:
                 finally:
                     t0 = time.perf_counter()
                     slam.shutdown()
+                    # Shutdown does not wait for local mapping and loop closing to finish: the exports
+                    # below are forked once they have ended (see _survives).
+                    timings["threads_ended"] = float(threads.wait_ended(THREADS_END_S))
                     timings["shutdown_s"] = time.perf_counter() - t0
                 export = tmp / "trajectory_euroc.txt"
                 kf_export = tmp / "keyframes_euroc.txt"

@@ -80,6 +80,20 @@ class ThreadWatch:
                 continue
         return total
 
+    def alive(self) -> list[int]:
+        """The watched threads that have not ended (a thread's entry in /proc goes when it ends)."""
+        now = thread_ids()
+        return [t for t in self.tids if t in now]
+
+    def wait_ended(self, timeout_s: float, poll_s: float = POLL_S) -> bool:
+        """Wait up to ``timeout_s`` for every watched thread to end; True when they all have."""
+        deadline = time.monotonic() + timeout_s
+        while self.alive():
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(poll_s)
+        return True
+
     def running(self) -> bool:
         """True when a watched thread is running or waiting for a CPU (state R)."""
         for tid in self.tids:
