@@ -189,7 +189,16 @@ def test_pace_overlap_auto_is_on_with_a_map_video_and_checks_the_fall_without_on
     assert O.pace_overlap(asked) == (0.95, O.OVERLAP_FALL_WITHOUT_MAP_VIDEO)
     assert O.pace_overlap({"pace_overlap": 0.8, "pace_overlap_fall": None, "map_video": None}) == (0.8, None)
     assert O.pace_overlap({"pace_overlap": 0, "pace_overlap_fall": 0.1, "map_video": "m.mp4"}) == (0.0, 0.1)
-    with pytest.raises(ArgumentError, match=r"pace_overlap: found 'yes'; expected 0..1 \(0: off\) or 'auto'"):
+    # "first": the overlap on the plain runs, every frame waiting on the retries
+    first = {"pace_overlap": "first", "pace_overlap_fall": "auto", "map_video": None}
+    assert O.pace_overlap(first) == (O.OVERLAP, O.OVERLAP_FALL_WITHOUT_MAP_VIDEO)
+    assert O._retry_settings({**first, "n_features": 1000}, 0, 640, 480)["pace_overlap"] == "first"
+    retry = O._retry_settings({**first, "n_features": 1000}, 1, 640, 480)
+    assert O.pace_overlap(retry) == (0.0, O.OVERLAP_FALL_WITHOUT_MAP_VIDEO)
+    assert O._retry_settings({**auto, "n_features": 1000}, 1, 640, 480)["pace_overlap"] == "auto"
+    with pytest.raises(
+        ArgumentError, match=r"pace_overlap: found 'yes'; expected 0..1 \(0: off\) or 'auto' or 'first'"
+    ):
         O.OrbSlam3Backend().run([], intrinsics(320, 240), {"pace_overlap": "yes"})
     with pytest.raises(
         ArgumentError, match=r"pace_overlap_fall: found -0.1; expected 0..1 \(null: not checked\)"

@@ -102,7 +102,8 @@ DEFAULTS: dict[str, Any] = {
     "pace_fps": 20.0,
     # "mapper" only: feed a frame at once while local mapping works when the last frame tracked at
     # least this share of the map points of the frame it maps (0: every frame waits for it; see
-    # softpipe.slam.pacing.MapperPacer). "auto": OVERLAP with a map video, 0 without.
+    # softpipe.slam.pacing.MapperPacer). "auto": OVERLAP with a map video, 0 without; "first": OVERLAP
+    # on the plain runs, 0 on the retries.
     "pace_overlap": "auto",
     # ... but not after a frame that tracked more than this fraction fewer points than the one
     # before it (null: not checked). "auto": not checked with a map video,
@@ -161,6 +162,8 @@ OVERLAP_FALL_WITHOUT_MAP_VIDEO = 0.03
 def pace_overlap(p: Mapping[str, Any]) -> tuple[float, float | None]:
     """The pacer's overlap and fall check for checked params ``p``, with "auto" resolved."""
     value = p["pace_overlap"]
+    if value == "first":  # the plain runs (the retries got 0 from _retry_settings)
+        value = OVERLAP
     overlap = (OVERLAP if p["map_video"] else 0.0) if value == "auto" else float(value)
     fall = p["pace_overlap_fall"]
     if fall == "auto":
@@ -348,14 +351,15 @@ def _check(p: dict[str, Any]) -> dict[str, Any]:
     if not float(p["pace_fps"]) >= 0.0:
         raise ArgumentError(f"estimate.orbslam3.pace_fps: found {p['pace_fps']}; expected a number >= 0")
     for key, words, off in (
-        ("pace_overlap", ("auto",), "0: off"),
+        ("pace_overlap", ("auto", "first"), "0: off"),
         ("pace_overlap_fall", ("auto", None), "null: not checked"),
     ):
         value = p[key]
         if value in words:
             continue
         if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0):
-            raise ArgumentError(f"estimate.orbslam3.{key}: found {value!r}; expected 0..1 ({off}) or 'auto'")
+            named = " or ".join(repr(w) for w in words if w is not None)
+            raise ArgumentError(f"estimate.orbslam3.{key}: found {value!r}; expected 0..1 ({off}) or {named}")
     if not 0.0 <= float(p["retry_below"]) <= 1.0:
         raise ArgumentError(f"estimate.orbslam3.retry_below: found {p['retry_below']}; expected 0..1")
     total = p["frames_total"]
@@ -576,7 +580,10 @@ def _retry_settings(p: dict[str, Any], j: int, width: int, height: int) -> dict[
     another ``n_features``."""
     if j <= 0:
         return p
-    return {**p, "n_features": retry_n_features(int(p["n_features"]), j, width, height)}
+    out = {**p, "n_features": retry_n_features(int(p["n_features"]), j, width, height)}
+    if p["pace_overlap"] == "first":
+        out["pace_overlap"] = 0.0
+    return out
 
 
 def _hopeless_misses(p: dict[str, Any], width: int, height: int) -> int | None:
