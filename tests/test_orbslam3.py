@@ -180,11 +180,15 @@ def test_bad_params(params: dict[str, object], error: type[Exception], match: st
         O.OrbSlam3Backend().run([], intrinsics(320, 240), params)
 
 
-def test_pace_overlap_auto_is_on_with_a_map_video_and_checks_the_fall_without_one() -> None:
+def test_pace_overlap_auto_is_on_with_a_map_video_and_on_first_attempts_without_one() -> None:
     assert O.DEFAULTS["pace_overlap"] == "auto" and O.DEFAULTS["pace_overlap_fall"] == "auto"
-    auto = {"pace_overlap": "auto", "pace_overlap_fall": "auto"}
-    assert O.pace_overlap({**auto, "map_video": "/x/tip_map.mp4"}) == (O.OVERLAP, None)
-    assert O.pace_overlap({**auto, "map_video": None}) == (0.0, O.OVERLAP_FALL_WITHOUT_MAP_VIDEO)
+    auto = {"pace_overlap": "auto", "pace_overlap_fall": "auto", "n_features": 1000}
+    mapped = {**auto, "map_video": "/x/tip_map.mp4"}
+    assert O.pace_overlap(mapped) == (O.OVERLAP, None)
+    assert O.pace_overlap(O._retry_settings(mapped, 1, 640, 480)) == (O.OVERLAP, None)  # retries too
+    bare = {**auto, "map_video": None}
+    assert O.pace_overlap(bare) == (O.OVERLAP, O.OVERLAP_FALL_WITHOUT_MAP_VIDEO)
+    assert O.pace_overlap(O._retry_settings(bare, 1, 640, 480))[0] == 0.0  # a retry waits
     asked = {"pace_overlap": 0.95, "pace_overlap_fall": "auto", "map_video": None}
     assert O.pace_overlap(asked) == (0.95, O.OVERLAP_FALL_WITHOUT_MAP_VIDEO)
     assert O.pace_overlap({"pace_overlap": 0.8, "pace_overlap_fall": None, "map_video": None}) == (0.8, None)
@@ -195,7 +199,10 @@ def test_pace_overlap_auto_is_on_with_a_map_video_and_checks_the_fall_without_on
     assert O._retry_settings({**first, "n_features": 1000}, 0, 640, 480)["pace_overlap"] == "first"
     retry = O._retry_settings({**first, "n_features": 1000}, 1, 640, 480)
     assert O.pace_overlap(retry) == (0.0, O.OVERLAP_FALL_WITHOUT_MAP_VIDEO)
-    assert O._retry_settings({**auto, "n_features": 1000}, 1, 640, 480)["pace_overlap"] == "auto"
+    assert (
+        O._retry_settings({**first, "n_features": 1000, "pace_overlap": 0.9}, 1, 640, 480)["pace_overlap"]
+        == 0.9
+    )  # a number holds on every run
     with pytest.raises(
         ArgumentError, match=r"pace_overlap: found 'yes'; expected 0..1 \(0: off\) or 'auto' or 'first'"
     ):
@@ -734,6 +741,8 @@ def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
     pace = tr.info["pace"]
     assert pace["mode"] == "mapper" and pace["threads"] >= 2 and pace["frames"] == 100
     assert pace["busy_frames"] >= 1 and pace["threads_cpu_s"] > 0
+    # a first attempt (no map video): frames also go while the threads work, where the points hold
+    assert pace["overlap"] == O.OVERLAP and pace["overlap_fall"] == O.OVERLAP_FALL_WITHOUT_MAP_VIDEO
 
 
 @pytest.mark.slow

@@ -102,8 +102,8 @@ DEFAULTS: dict[str, Any] = {
     "pace_fps": 20.0,
     # "mapper" only: feed a frame at once while local mapping works when the last frame tracked at
     # least this share of the map points of the frame it maps (0: every frame waits for it; see
-    # softpipe.slam.pacing.MapperPacer). "auto": OVERLAP with a map video, 0 without; "first": OVERLAP
-    # on the plain runs, 0 on the retries.
+    # softpipe.slam.pacing.MapperPacer). "first": OVERLAP on the plain runs, 0 on the retries; "auto":
+    # OVERLAP on every run with a map video, as "first" without one.
     "pace_overlap": "auto",
     # ... but not after a frame that tracked more than this fraction fewer points than the one
     # before it (null: not checked). "auto": not checked with a map video,
@@ -145,12 +145,14 @@ DEFAULTS: dict[str, Any] = {
     "relocalize_s": 30.0,
 }
 
-#: ``pace_overlap: auto`` with a map video (without one: 0, every frame waits). Measured on the 63
-#: paper-sim trials (docs/results.md, "Frames fed while ORB-SLAM3 maps"). With map videos: tracked
-#: >= 95 % in 60 against 62 with every frame waiting, projected e_t mean 0.09 % against 0.17, the
-#: estimate stage 27 % faster. Without map videos, with the fall check below, three runs gave 9, 8
-#: and 8 of 9 cells no worse than Table II (e_t mean 0.19, 0.25, 0.31 %) against 9 of 9 in each of
-#: three runs waiting (0.18, 0.19, 0.17 %): there the overlap stays off unless asked for.
+#: ``pace_overlap: auto``: with a map video on every run, without one on the plain runs only (the
+#: retries wait). Measured on the 63 paper-sim trials (docs/results.md, "Frames fed while ORB-SLAM3
+#: maps" and "The overlap on first attempts"). With map videos: tracked >= 95 % in 60 against 62
+#: with every frame waiting, projected e_t mean 0.09 % against 0.17, the estimate stage 27 % faster.
+#: Without map videos, overlapping every run (with the fall check below) gave 9, 8 and 8 of 9 cells
+#: no worse than Table II in three runs (e_t mean 0.19, 0.25, 0.31 %); overlapping the first runs
+#: only, 9 and 9 (0.22, 0.19 %), against 9 of 9 with every frame waiting (0.17-0.19 %), and the
+#: throughput clip ran at 31 frames/s at 640x480 against 26.
 OVERLAP = 0.95
 #: ``pace_overlap_fall: auto`` without a map video. Without map videos the overlap alone lost
 #: trajectories ORB-SLAM3 tracks fully when every frame waits (e_t mean 0.26 against 0.19 %, 3
@@ -162,9 +164,8 @@ OVERLAP_FALL_WITHOUT_MAP_VIDEO = 0.03
 def pace_overlap(p: Mapping[str, Any]) -> tuple[float, float | None]:
     """The pacer's overlap and fall check for checked params ``p``, with "auto" resolved."""
     value = p["pace_overlap"]
-    if value == "first":  # the plain runs (the retries got 0 from _retry_settings)
-        value = OVERLAP
-    overlap = (OVERLAP if p["map_video"] else 0.0) if value == "auto" else float(value)
+    # "first" and "auto" on the plain runs; a retry that waits got 0 from _retry_settings
+    overlap = OVERLAP if value in ("auto", "first") else float(value)
     fall = p["pace_overlap_fall"]
     if fall == "auto":
         return overlap, None if p["map_video"] else OVERLAP_FALL_WITHOUT_MAP_VIDEO
@@ -581,8 +582,8 @@ def _retry_settings(p: dict[str, Any], j: int, width: int, height: int) -> dict[
     if j <= 0:
         return p
     out = {**p, "n_features": retry_n_features(int(p["n_features"]), j, width, height)}
-    if p["pace_overlap"] == "first":
-        out["pace_overlap"] = 0.0
+    if p["pace_overlap"] == "first" or (p["pace_overlap"] == "auto" and not p["map_video"]):
+        out["pace_overlap"] = 0.0  # every frame of a retry waits
     return out
 
 
