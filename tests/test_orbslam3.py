@@ -719,8 +719,9 @@ def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
     R, t, s = umeyama_alignment(est.T, ref.T, with_scale=True)
     rmse = float(np.sqrt(np.mean(np.sum((ref - (s * est @ R.T + t)) ** 2, axis=1))))
     path = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
-    # Measured: 0.8-1.3 % of the path on a quiet machine, up to 6 % with the cores overloaded; a
-    # wrong pose convention gives tens of %.
+    # Measured: 1.0-1.9 % of the path on a quiet machine with the pacer's overlap (the default on a
+    # first attempt), 0.7-0.8 % with every frame waiting (pace_overlap 0), up to 6 % with the cores
+    # overloaded; a wrong pose convention gives tens of %.
     assert rmse < 0.10 * path, (rmse, path)
     # Orientation, independent of the world frames: rotation of each frame relative to the first.
     Re, Rt = tr.T_slam_C[ok, :3, :3], poses[ok, :3, :3]

@@ -162,7 +162,8 @@ OVERLAP_FALL_WITHOUT_MAP_VIDEO = 0.03
 
 
 def pace_overlap(p: Mapping[str, Any]) -> tuple[float, float | None]:
-    """The pacer's overlap and fall check for checked params ``p``, with "auto" resolved."""
+    """The pacer's overlap and fall check for checked params ``p`` of a run, with "auto" and "first"
+    resolved (a retry's params come from :func:`_retry_settings`)."""
     value = p["pace_overlap"]
     # "first" and "auto" on the plain runs; a retry that waits got 0 from _retry_settings
     overlap = OVERLAP if value in ("auto", "first") else float(value)
@@ -578,7 +579,8 @@ def _read_euroc(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
 
 def _retry_settings(p: dict[str, Any], j: int, width: int, height: int) -> dict[str, Any]:
     """The parameters of retry ``j`` (1-based; <= 0: the plain run) on ``width`` x ``height`` frames:
-    another ``n_features``."""
+    another ``n_features``, and every frame waiting for local mapping where ``pace_overlap`` is
+    "first" (or "auto" without a map video)."""
     if j <= 0:
         return p
     out = {**p, "n_features": retry_n_features(int(p["n_features"]), j, width, height)}
