@@ -347,6 +347,8 @@ def test_a_retry_on_larger_frames_extracts_more_features(monkeypatch: pytest.Mon
     assert "ORBextractor.nFeatures: 1624" in str(calls[1]["text"])
     assert tr.info["runs"]["frame_size"] == [960, 540]
     assert [s["n_features"] for s in tr.info["runs"]["settings"]] == [1000, 1624]
+    # no map video: the first attempt overlaps local mapping, the retry waits for it on every frame
+    assert [s["pace_overlap"] for s in tr.info["runs"]["settings"]] == [O.OVERLAP, 0.0]
 
 
 def test_retries_stop_at_their_count_and_keep_the_best(monkeypatch: pytest.MonkeyPatch) -> None:

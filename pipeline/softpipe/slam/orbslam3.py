@@ -925,7 +925,12 @@ class OrbSlam3Backend:
             t_run = time.perf_counter()
             results.append(self._run_once(held.frames(), width, height, text, run_p, most_misses, hopeless))
             settings.append(
-                {"n_features": int(run_p["n_features"]), "retry": max(j, 0), "s": time.perf_counter() - t_run}
+                {
+                    "n_features": int(run_p["n_features"]),
+                    "pace_overlap": pace_overlap(run_p)[0],
+                    "retry": max(j, 0),
+                    "s": time.perf_counter() - t_run,
+                }
             )
             if len(results) < runs:
                 if held.dropped:
