@@ -151,7 +151,7 @@ DEFAULTS: dict[str, Any] = {
 #: with every frame waiting, projected e_t mean 0.09 % against 0.17, the estimate stage 27 % faster.
 #: Without map videos, overlapping every run (with the fall check below) gave 9, 8 and 8 of 9 cells
 #: no worse than Table II in three runs (e_t mean 0.19, 0.25, 0.31 %); overlapping the first runs
-#: only, 9 and 9 (0.22, 0.19 %), against 9 of 9 with every frame waiting (0.17-0.19 %), and the
+#: only, 9, 9 and 9 (0.22, 0.19, 0.20 %), against 9 of 9 with every frame waiting (0.17-0.19 %), and the
 #: throughput clip ran at 31 frames/s at 640x480 against 26.
 OVERLAP = 0.95
 #: ``pace_overlap_fall: auto`` without a map video. Without map videos the overlap alone lost
