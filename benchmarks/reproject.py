@@ -65,6 +65,8 @@ def _camera_errors(metrics: dict[str, Any]) -> dict[str, dict[str, float | None]
         cam: {
             "e_t_projected": m.get("projected", {}).get("e_t_percent"),
             "e_t_slam": m.get("slam", {}).get("e_t_percent"),
+            "e_R_projected": m.get("projected", {}).get("e_R"),
+            "e_theta_z_projected": m.get("projected", {}).get("e_theta_z_rad"),
             "tracked_fraction": m.get("tracked_fraction"),
         }
         for cam, m in metrics.get("cameras", {}).items()
@@ -97,17 +99,19 @@ def reproject_trial(
     return record
 
 
-def _mean_projected(errors: dict[str, Any]) -> float | None:
-    values = [
-        c["e_t_projected"]
-        for c in errors.values()
-        if isinstance(c, dict) and c.get("e_t_projected") is not None
-    ]
+def _mean_projected(errors: dict[str, Any], key: str = "e_t_projected") -> float | None:
+    values = [c[key] for c in errors.values() if isinstance(c, dict) and c.get(key) is not None]
     return float(np.mean(values)) if values else None
 
 
+#: Table III's projected errors: this script's key, PAPER_SIM's.
+TABLE3 = {"e_R_projected": "e_R", "e_theta_z_projected": "e_tz"}
+
+
 def cells(records: list[dict[str, Any]], n_variants: int) -> list[dict[str, Any]]:
-    """Mean projected e_t per paper-sim (trajectory, length) cell: the study's and each variant's."""
+    """Mean projected e_t per paper-sim (trajectory, length) cell: the study's and each variant's;
+    ``table3``: the same for the projected e_R and e_θz (absent from studies before they were
+    recorded here: ``study`` None)."""
     groups: dict[tuple[str, int], list[dict[str, Any]]] = {}
     for r in records:
         m = re.fullmatch(r"sim_(traj\d)_L(\d+)_p\d+", r["trial"])
@@ -121,16 +125,27 @@ def cells(records: list[dict[str, Any]], n_variants: int) -> list[dict[str, Any]
             got = [v for v in values if v is not None]
             return float(np.mean(got)) if len(got) == len(values) else None
 
+        paper = PAPER_SIM.get((key[0], key[1] / 100), {})
         out.append(
             {
                 "trajectory": key[0],
                 "length_m": key[1] / 100,
                 "trials": len(rows),
-                "paper": PAPER_SIM.get((key[0], key[1] / 100), {}).get("e_t", (None, None))[1],
+                "paper": paper.get("e_t", (None, None))[1],
                 "study": mean([_mean_projected(r["study"]) for r in rows]),
                 "variants": [
                     mean([_mean_projected(r["variants"][k]) for r in rows]) for k in range(n_variants)
                 ],
+                "table3": {
+                    name: {
+                        "paper": paper.get(paper_key, (None, None))[1],
+                        "variants": [
+                            mean([_mean_projected(r["variants"][k], name) for r in rows])
+                            for k in range(n_variants)
+                        ],
+                    }
+                    for name, paper_key in TABLE3.items()
+                },
             }
         )
     return out
@@ -232,6 +247,19 @@ def main(argv: list[str] | None = None) -> int:
             _cells_met(table, lambda c: c["study"]),
             *[_cells_met(table, lambda c, k=k: c["variants"][k]) for k in range(len(variants))],
         ],
+        "table3_cells_no_worse_than_paper": {
+            name: [
+                sum(
+                    1
+                    for c in table
+                    if c["table3"][name]["paper"] is not None
+                    and c["table3"][name]["variants"][k] is not None
+                    and c["table3"][name]["variants"][k] <= c["table3"][name]["paper"]
+                )
+                for k in range(len(variants))
+            ]
+            for name in TABLE3
+        },
     }
     json.dump(doc, sys.stdout, indent=1)
     sys.stdout.write("\n")

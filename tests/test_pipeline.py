@@ -294,11 +294,12 @@ def test_a_calibration_scale_that_misplaces_the_map_video_map_is_tracked_again(
     assert len(warned) == 1 and "was 5 times what the scene depth of its move shows" in warned[0]
 
 
-@pytest.mark.parametrize("bridge", [True, False])
+@pytest.mark.parametrize(("bridge", "kinematic"), [(True, True), (True, False), (False, True)])
 def test_frames_missing_from_slam_are_bridged_by_rotation_odometry(
-    tiny_raw: Path, tmp_path: Path, bridge: bool
+    tiny_raw: Path, tmp_path: Path, bridge: bool, kinematic: bool
 ) -> None:
-    """A trajectory file with 20 frames cut out: rotation odometry on the video fills them."""
+    """A trajectory file with 20 frames cut out: rotation odometry on the video fills them, its
+    frame pairs fitted again on the baselines of the PCC fit (``bridge_kinematic``) or not."""
     from softpipe.geometry import matrix_from_quat_wxyz, rotation_angle
     from softpipe.sources.trajectory import Trajectory, write_tum
     from softpipe.stages.estimate import EstimateParams, run_estimate
@@ -315,8 +316,11 @@ def test_frames_missing_from_slam_are_bridged_by_rotation_odometry(
     t_cam = frames["t_camera_ns"].to_numpy()[truth["frame"].to_numpy()]
     write_tum(tum, Trajectory(t_cam[keep], T_S0_C[keep]))
     processed = tmp_path / "processed"
-    params = EstimateParams(backend="replay", replay={"tip": str(tum)}, bridge_lost=bridge)
-    info = run_estimate(interim, params, processed).cameras["tip"]
+    params = EstimateParams(
+        backend="replay", replay={"tip": str(tum)}, bridge_lost=bridge, bridge_kinematic=kinematic
+    )
+    res = run_estimate(interim, params, processed)
+    info = res.cameras["tip"]
     assert info["tracked_fraction"] == pytest.approx(40 / 60)
     shape = pd.read_parquet(processed / "shape.parquet").set_index("frame")
     slam = pd.read_parquet(processed / "slam.parquet").set_index("frame")
@@ -333,7 +337,16 @@ def test_frames_missing_from_slam_are_bridged_by_rotation_odometry(
         slam.loc[cut, ["bridged_qw", "bridged_qx", "bridged_qy", "bridged_qz"]].to_numpy()
     )
     R_t = T_S0_C[gap.to_numpy(), :3, :3]
-    assert rotation_angle(np.einsum("nji,njk->nik", R_b, R_t)).max() < 0.01
+    err = rotation_angle(np.einsum("nji,njk->nik", R_b, R_t))
+    assert err.max() < 0.01
+    # refitted on the baselines: 1.6 mrad mean against 2.5 from the rotation-only and essential fits
+    assert err.mean() < (0.002 if kinematic else 0.003)
+    odo = info["rotation_odometry"]
+    timings = json.loads((processed / "estimate.json").read_text())["timings_s"]
+    if kinematic:
+        assert odo["pairs_refined_on_baselines"] > 0 and "bridge_kinematic_s" in timings
+    else:
+        assert "pairs_refined_on_baselines" not in odo and "bridge_kinematic_s" not in timings
     q_true = pd.read_parquet(tiny_raw / "tiny" / "truth" / "q.parquet").set_index("frame")
     # The bending is recovered from the rotation alone; the elongation is not measured there (0).
     assert np.abs(shape.loc[cut, "dx"] - q_true.loc[cut, "dx"]).max() < 5e-4
@@ -393,10 +406,15 @@ def test_rotation_odometry_run_alongside_gives_the_same_rotations(tiny_raw: Path
     with _AlongsideOdometry(args) as job:
         done = job.result(wait_s=120.0)
     assert done is not None
-    relative, info = done
-    here, here_info = odometry(*args)
+    relative, info, bearings = done
+    here, here_info, here_bearings = odometry(*args)
     assert info["alongside"] is True and info["odometry_s"] > 0
     assert info["pairs_measured"] == here_info["pairs_measured"] == 59
+    # each measured pair's inlier bearings, for the fit on the kinematic baselines
+    assert len(bearings) == len(here_bearings) == 90 and all(b is None for b in bearings[:31])
+    for (a, b), (a_here, b_here) in zip(bearings[31:], here_bearings[31:], strict=True):
+        assert a.shape == b.shape == a_here.shape == b_here.shape and a.shape[1] == 3 and a.shape[0] >= 25
+        np.testing.assert_allclose(np.linalg.norm(a, axis=1), 1.0, atol=1e-6)
     assert np.isnan(relative[:31]).all() and np.isfinite(relative[31:]).all()
     assert rotation_angle(np.einsum("nji,njk->nik", relative[31:], here[31:])).max() < 1e-6
 

@@ -9,7 +9,13 @@ from scipy.spatial.transform import Rotation
 
 from softpipe.errors import ArgumentError
 from softpipe.geometry import rotation_angle
-from softpipe.slam.rotation import bridge_rotations, fill_short_gaps, kabsch_rotation, relative_rotations
+from softpipe.slam.rotation import (
+    bridge_rotations,
+    fill_short_gaps,
+    kabsch_rotation,
+    refine_on_baselines,
+    relative_rotations,
+)
 
 W, H = 320, 240
 K = np.array([[260.0, 0.0, 160.0], [0.0, 260.0, 120.0], [0.0, 0.0, 1.0]])
@@ -194,3 +200,42 @@ def test_bridge_spreads_drift_between_anchors_and_stops_at_broken_steps() -> Non
 def test_bridge_bad_shapes() -> None:
     with pytest.raises(ArgumentError, match=r"two \(N, 3, 3\) arrays"):
         bridge_rotations(np.zeros((3, 3, 3)), np.zeros((4, 3, 3)))
+
+
+def _two_views(R: np.ndarray, t: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Bearings of 300 points 1-4 m in front of camera 1 (within 30 degrees of its axis) in camera 1
+    and in camera 2, ``x2 = R x1 + t``, with 0.3 px of noise at f = 500 px."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(300, 3)) * [0.3, 0.25, 0.0] + [0.0, 0.0, 1.0]
+    X = d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(1.0, 4.0, (300, 1))
+    X2 = X @ R.T + t
+
+    def bearings(P: np.ndarray) -> np.ndarray:
+        xy = P[:, :2] / P[:, 2:] + rng.normal(scale=0.3 / 500, size=(len(P), 2))
+        b = np.concatenate([xy, np.ones((len(P), 1))], axis=1)
+        return b / np.linalg.norm(b, axis=1, keepdims=True)
+
+    return bearings(X), bearings(X2)
+
+
+def test_refit_on_the_baseline_removes_the_parallax_read_as_rotation() -> None:
+    """A tip camera's pair on a short robot: 40 mrad of turn, 3 mm sideways. The rotation-only fit
+    reads the parallax as about a milliradian more turn; with the baseline's direction known (its
+    length and sign do not matter) its error falls to a fifth (the noise's share along the baseline)."""
+    R = Rotation.from_rotvec([0.0, -0.040, 0.002]).as_matrix()
+    t = np.array([0.003, 0.0, 0.0002])
+    a, b = _two_views(R, t)
+    R_rot = kabsch_rotation(a, b)
+    err_rot = rotation_angle(R_rot.T @ R)
+    assert err_rot > 5e-4
+    relative = np.stack([np.full((3, 3), np.nan), R_rot, R_rot, R_rot, R_rot])
+    pairs = [None, (a.astype(np.float32), b.astype(np.float32))] + [(a, b)] * 3
+    baselines = np.stack([np.full(3, np.nan), t, -5.0 * t, np.full(3, np.nan), 1e-5 * t])
+    out, refined = refine_on_baselines(relative, pairs, baselines, 500.0)
+    assert refined.tolist() == [False, True, True, False, False]
+    for k in (1, 2):
+        assert rotation_angle(out[k].T @ R) < 0.3 * err_rot
+    np.testing.assert_array_equal(out[3:], relative[3:])  # unknown or too short a baseline: as measured
+    assert np.isnan(out[0]).all()
+    with pytest.raises(ArgumentError, match="expected \\(N, 3, 3\\), N and \\(N, 3\\)"):
+        refine_on_baselines(relative, pairs[:2], baselines, 500.0)

@@ -28,6 +28,16 @@ with anchors on both sides has the chain's disagreement at the far anchor spread
 
 For a PCC segment the camera's rotation alone fixes the bending (Δx, Δy), which is what the
 projection uses these frames for (``softpipe.projection``, rotation-only measurements).
+
+:func:`refine_on_baselines` fits a pair's rotation again once the direction of the camera's
+translation over the pair is known, from the PCC model fitted to the bridged rotations: the
+essential matrix ``[t]x R`` then has the rotation's three degrees of freedom only, and every point's
+parallax along the known baseline is absorbed by its depth instead of leaking into the rotation.
+On a short robot the translation's parallax is a steady few percent of each pair's rotation (the
+tip moves along the bend), so the rotation-only chain over-turns by tens of mrad over a bend; the
+two-view essential matrix cannot separate it at baselines of millimetres, the given direction can.
+The rotation-only fit, the direction from the projection, and this fit again: an alternation no
+library does, written here (the least squares by ``scipy.optimize.least_squares``).
 """
 
 from __future__ import annotations
@@ -39,6 +49,7 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation, Slerp
 
 from softpipe.errors import ArgumentError
@@ -52,8 +63,12 @@ __all__ = [
     "bridge_rotations",
     "fill_short_gaps",
     "kabsch_rotation",
+    "refine_on_baselines",
     "relative_rotations",
 ]
+
+#: Inlier bearings of one frame pair, ``(a, b)`` (m, 3) float32: frame k-1's and frame k's.
+PairBearings = tuple[NDArray[np.float32], NDArray[np.float32]]
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,6 +83,8 @@ class RelativeRotations:
       the last measured rotation carries the corners (a turn faster than the image pyramid reaches).
     - ``essential`` (N,) bool: pairs whose rotation came from the essential matrix
       (``pair_model="essential"``).
+    - ``bearings`` (N,): each measured pair's inlier bearings (:data:`PairBearings`, for
+      :func:`refine_on_baselines`), None where unmeasured.
     """
 
     R: FloatArray
@@ -75,6 +92,7 @@ class RelativeRotations:
     residual_rad: FloatArray
     predicted: NDArray[np.bool_] | None = None
     essential: NDArray[np.bool_] | None = None
+    bearings: list[PairBearings | None] | None = None
 
     @property
     def measured(self) -> NDArray[np.bool_]:
@@ -160,14 +178,15 @@ def _pair_rotation(
     ransac_px: float,
     min_inliers: int,
     essential_px: float | None = None,
-) -> tuple[FloatArray, int, float, bool]:
-    """``(R, inliers, residual, from_essential)`` of one frame pair from corners ``p0`` of ``prev``
-    (NaN, 0, NaN, False when fewer than ``min_inliers`` consistent tracks), KLT started at
-    ``guess`` when given; ``essential_px`` set: the essential matrix's rotation where usable."""
+) -> tuple[FloatArray, int, float, bool, PairBearings | None]:
+    """``(R, inliers, residual, from_essential, bearings)`` of one frame pair from corners ``p0``
+    of ``prev`` (NaN, 0, NaN, False, None when fewer than ``min_inliers`` consistent tracks), KLT
+    started at ``guess`` when given; ``essential_px`` set: the essential matrix's rotation where
+    usable. ``bearings``: the homography's inliers in both frames."""
     nan3 = np.full((3, 3), np.nan)
     p1, ok = track_corners(prev, img, p0, fb_max_px, guess, **lk)
     if int(ok.sum()) < min_inliers:
-        return nan3, 0, np.nan, False
+        return nan3, 0, np.nan, False, None
     a = _bearings(p0.reshape(-1, 2)[ok], K, dist, model)
     b = _bearings(p1.reshape(-1, 2)[ok], K, dist, model)
     # The homography of normalised points is the rotation when translation is negligible;
@@ -175,14 +194,15 @@ def _pair_rotation(
     _, mask = cv2.findHomography(a[:, :2] / a[:, 2:], b[:, :2] / b[:, 2:], cv2.RANSAC, ransac_px / f)
     keep = mask.reshape(-1).astype(bool) if mask is not None else np.zeros(len(a), bool)
     if int(keep.sum()) < min_inliers:
-        return nan3, 0, np.nan, False
+        return nan3, 0, np.nan, False, None
     R = kabsch_rotation(a[keep], b[keep])
     R_e = _essential_rotation(a, b, R, f, essential_px) if essential_px is not None else None
     if R_e is not None:
         R = R_e
     err = np.einsum("ij,ij->i", b[keep], a[keep] @ R.T)
     res = float(np.sqrt(np.mean(np.arccos(np.clip(err, -1.0, 1.0)) ** 2)))
-    return R, int(keep.sum()), res, R_e is not None
+    pair = (a[keep].astype(np.float32), b[keep].astype(np.float32))
+    return R, int(keep.sum()), res, R_e is not None, pair
 
 
 def relative_rotations(
@@ -197,13 +217,15 @@ def relative_rotations(
     ransac_px: float = 1.5,
     pair_model: str = "rotation",
     essential_px: float = 1.0,
+    keep_bearings: bool = False,
 ) -> RelativeRotations:
     """Measure the rotation between each pair of consecutive grayscale frames (see module doc).
 
     ``K`` (3, 3) and ``dist`` are the intrinsics at the frames' resolution (``model`` "radtan" or
     "equidistant"). A pair with fewer than ``min_inliers`` consistent feature tracks is left NaN.
     ``pair_model``: "rotation" (the rotation-only fit) or "essential" (the essential matrix's
-    rotation where it agrees with it, RANSAC threshold ``essential_px``).
+    rotation where it agrees with it, RANSAC threshold ``essential_px``). ``keep_bearings``: also
+    return each pair's inlier bearings (:attr:`RelativeRotations.bearings`).
     """
     K = np.asarray(K, dtype=np.float64)
     dist = np.asarray(dist, dtype=np.float64).reshape(-1)
@@ -223,6 +245,7 @@ def relative_rotations(
     last: FloatArray | None = None  # the last measured rotation
     predicted: list[bool] = []
     from_essential: list[bool] = []
+    bearings: list[PairBearings | None] = []
     lk = {
         "winSize": (21, 21),
         "maxLevel": 3,
@@ -238,13 +261,14 @@ def relative_rotations(
             residuals.append(np.nan)
             predicted.append(False)
             from_essential.append(False)
+            bearings.append(None)
             prev = img
             continue
-        R, n_in, res, second, ess = nan3, 0, np.nan, False, False
+        R, n_in, res, second, ess, pair = nan3, 0, np.nan, False, False, None
         corners = cv2.goodFeaturesToTrack(prev, maxCorners=max_corners, qualityLevel=0.01, minDistance=8)
         if corners is not None and len(corners) >= min_inliers:
             p0 = np.ascontiguousarray(corners, dtype=np.float32)
-            R, n_in, res, ess = _pair_rotation(
+            R, n_in, res, ess, pair = _pair_rotation(
                 prev, img, p0, None, K, dist, model, lk, f, fb_max_px, ransac_px, min_inliers, ess_px
             )
             if n_in == 0 and last is not None:
@@ -252,7 +276,7 @@ def relative_rotations(
                 # motion): start it where the last measured rotation would carry the corners.
                 guess = _predict(p0.reshape(-1, 2).astype(np.float64), last, K, dist, model)
                 if guess is not None:
-                    R, n_in, res, ess = _pair_rotation(
+                    R, n_in, res, ess, pair = _pair_rotation(
                         prev, img, p0, guess, K, dist, model, lk, f, fb_max_px, ransac_px, min_inliers, ess_px
                     )
                     second = n_in > 0
@@ -260,6 +284,7 @@ def relative_rotations(
             last = R
         predicted.append(second)
         from_essential.append(ess)
+        bearings.append(pair if keep_bearings else None)
         Rs.append(R)
         inliers.append(n_in)
         residuals.append(res)
@@ -270,7 +295,83 @@ def relative_rotations(
         residual_rad=np.array(residuals, dtype=np.float64),
         predicted=np.array(predicted, dtype=bool),
         essential=np.array(from_essential, dtype=bool),
+        bearings=bearings if keep_bearings else None,
     )
+
+
+#: A pair is fitted again on its baseline when the camera moved at least this far over it (m): below,
+#: the parallax is far under a pixel at any scene depth the corners are tracked at.
+BASELINE_MIN_M = 1e-4
+
+
+def _skew(t: FloatArray) -> FloatArray:
+    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+
+
+def _sampson(R: FloatArray, t_hat: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
+    """Sampson distances (m,) of bearings ``a`` -> ``b`` to the essential matrix ``[t_hat]x R``, in
+    normalised image units (both bearings scaled to z = 1)."""
+    E = _skew(t_hat) @ R
+    xa = a / a[:, 2:]
+    xb = b / b[:, 2:]
+    Ea = xa @ E.T
+    Etb = xb @ E
+    num = np.einsum("ij,ij->i", xb, Ea)
+    return np.asarray(num / np.sqrt(Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Etb[:, 0] ** 2 + Etb[:, 1] ** 2 + 1e-30))
+
+
+def _turned_sampson(
+    w: FloatArray, R0: FloatArray, t_hat: FloatArray, a: FloatArray, b: FloatArray
+) -> FloatArray:
+    """:func:`_sampson` of ``R0`` turned by the rotation vector ``w`` (the least squares' unknowns)."""
+    return _sampson(Rotation.from_rotvec(w).as_matrix() @ R0, t_hat, a, b)
+
+
+def refine_on_baselines(
+    relative: FloatArray,
+    bearings: list[PairBearings | None],
+    baselines: FloatArray,
+    f: float,
+    *,
+    huber_px: float = 1.0,
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Each pair's rotation fitted again with the direction of its translation given (module doc).
+
+    ``relative`` (N, 3, 3) as :attr:`RelativeRotations.R`; ``bearings`` (N,) its
+    :attr:`RelativeRotations.bearings`; ``baselines`` (N, 3): the translation ``t`` of
+    ``T_{C_k C_{k-1}}`` (frame k-1's points in frame k are ``R x + t``), metres, NaN where unknown;
+    ``f`` the focal length in pixels (the Huber scale ``huber_px`` is in pixels). A pair is fitted
+    where its rotation and bearings exist and ``|t|`` is at least :data:`BASELINE_MIN_M`; the fit
+    (Sampson distances to ``[t]x R``, starting from the pair's rotation) is kept when it lies within
+    ``ESSENTIAL_MAX_RAD`` of it. Returns the refined copy and the mask of refined pairs.
+    """
+    R_all = np.array(relative, dtype=np.float64, copy=True)
+    t_all = np.asarray(baselines, dtype=np.float64)
+    n = R_all.shape[0]
+    if R_all.shape != (n, 3, 3) or t_all.shape != (n, 3) or len(bearings) != n:
+        raise ArgumentError(
+            f"relative, bearings, baselines: expected (N, 3, 3), N and (N, 3), found {R_all.shape}, "
+            f"{len(bearings)} and {t_all.shape}"
+        )
+    refined = np.zeros(n, dtype=bool)
+    for k in range(n):
+        pair, t = bearings[k], t_all[k]
+        if pair is None or not np.all(np.isfinite(R_all[k])) or not np.all(np.isfinite(t)):
+            continue
+        norm = float(np.linalg.norm(t))
+        if norm < BASELINE_MIN_M:
+            continue
+        a, b = (np.asarray(v, dtype=np.float64) for v in pair)
+        R0, t_hat = R_all[k], t / norm
+
+        fit = least_squares(
+            _turned_sampson, np.zeros(3), loss="huber", f_scale=huber_px / f, args=(R0, t_hat, a, b)
+        )
+        R = Rotation.from_rotvec(fit.x).as_matrix() @ R0
+        if fit.success and float(rotation_angle(R.T @ R0)) <= ESSENTIAL_MAX_RAD:
+            R_all[k] = R
+            refined[k] = True
+    return R_all, refined
 
 
 def fill_short_gaps(relative: FloatArray, max_gap: int = 2) -> tuple[FloatArray, NDArray[np.bool_]]:

@@ -137,6 +137,12 @@ class EstimateParams(BaseModel):
     bridge_min_inliers: int = Field(
         25, ge=8, description="rotation odometry: consistent tracks needed to measure a frame pair"
     )
+    bridge_kinematic: bool = Field(
+        True,
+        description="rotation odometry: fit each bridged frame pair's rotation again on the direction of "
+        "the translation the PCC fit gives it, then bridge and project again (removes the parallax "
+        "the rotation-only fit reads as rotation)",
+    )
     bridge_pair_model: Literal["rotation", "essential"] = Field(
         "essential",
         description="rotation odometry: a frame pair's rotation from the rotation-only fit, or from the "
@@ -458,7 +464,7 @@ class _AlongsideOdometry:
         self._child, self._receive = workers.start_child(workers.odometry_child, args)
         self._video = args[0]
 
-    def result(self, wait_s: float = 1.0) -> tuple[FloatArray, dict[str, Any]] | None:
+    def result(self, wait_s: float = 1.0) -> tuple[FloatArray, dict[str, Any], list[Any]] | None:
         try:
             if not self._receive.poll(wait_s):
                 return None
@@ -473,8 +479,8 @@ class _AlongsideOdometry:
             self.cancel()
         if kind == "error":
             raise payload
-        relative, info = payload
-        return relative, info
+        relative, info, bearings = payload
+        return relative, info, bearings
 
     def cancel(self) -> None:
         if self._child.is_alive():
@@ -699,6 +705,28 @@ def _retry_overrides(params: EstimateParams, info: dict[str, Any]) -> dict[str, 
     return {"n_features": retry_n_features(n0, runs, *size), "retries": 0, "runs": 1}
 
 
+def _nearest(
+    t_src: NDArray[np.int64], t_query: NDArray[np.int64], period: float
+) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
+    """For each time of ``t_query``, the index of the nearest time of the sorted ``t_src`` and
+    whether it lies within half a ``period`` of it."""
+    if len(t_src) > 1:
+        j = np.clip(np.searchsorted(t_src, t_query), 1, len(t_src) - 1)
+        j = np.where(np.abs(t_src[j - 1] - t_query) < np.abs(t_src[j] - t_query), j - 1, j)
+    else:
+        j = np.zeros(len(t_query), dtype=np.intp)
+    return j, np.abs(t_src[j] - t_query) <= 0.5 * period
+
+
+def _pair_baselines(T: FloatArray) -> FloatArray:
+    """(N, 3): the translation of ``T_{C_k C_{k-1}}`` for consecutive camera poses ``T`` (N, 4, 4)
+    in S0, ``R_k^T (p_{k-1} - p_k)``; NaN where either pose is missing (and for k = 0)."""
+    out = np.full((len(T), 3), np.nan)
+    if len(T) > 1:
+        out[1:] = np.einsum("nji,nj->ni", T[1:, :3, :3], T[:-1, :3, 3] - T[1:, :3, 3])
+    return out
+
+
 def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> EstimateResult:
     """Estimate SLAM poses, scale and PCC shape for one ingested trial; see the module doc."""
     from softpipe import kinematics
@@ -724,15 +752,24 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
 
     # Base to tip (Algorithm 1 order): a distal camera's kinematic scale needs the proximal fit.
     order = sorted(range(len(spec.cameras)), key=lambda k: robot.cameras[k].segment)
-    odometry_cache: dict[str, tuple[FloatArray, dict[str, Any]]] = {}
+    # camera -> (relative rotations, info, each pair's inlier bearings): see workers.odometry
+    odometry_cache: dict[str, tuple[FloatArray, dict[str, Any], list[Any]]] = {}
     # Each camera's SLAM track of its first run: a camera whose scale is redone after a proximal
     # camera's kinematic retry is not tracked again.
     track_cache: dict[str, Any] = {}
     cam_warnings: dict[str, list[str]] = {}
+    # Warnings of the checks after a camera's processing (the kinematic retry): kept when the
+    # camera is processed again on the same track.
+    late_warnings: dict[str, list[str]] = {}
     slam_rows: dict[str, pd.DataFrame] = {}
+    used_tracks: dict[str, Any] = {}  # the SLAM track each camera's current poses come from
+    bridge_focal: dict[str, float] = {}  # focal length [px] of the frames the odometry measured
 
-    def process_camera(ci: int, overrides: dict[str, Any], alongside: contextlib.ExitStack) -> None:
-        """SLAM, scale, S0 alignment and bridge of camera ``ci`` (backend params ``overrides``)."""
+    def process_camera(
+        ci: int, overrides: dict[str, Any], alongside: contextlib.ExitStack, track_given: Any = None
+    ) -> None:
+        """SLAM, scale, S0 alignment and bridge of camera ``ci`` (backend params ``overrides``;
+        ``track_given``: this SLAM track instead of a run)."""
         cam = spec.cameras[ci]
         cam_w = cam_warnings[cam.name] = []
         t_cam = time.perf_counter()
@@ -766,7 +803,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             cam_w.append(f"camera {cam.name}: SLAM ran at {size[0]}x{size[1]} ({note})")
         # Started beside SLAM at the lowest CPU priority, the rotation odometry is usually done by
         # the time SLAM is (paced SLAM leaves a core mostly idle); dropped when SLAM tracked all.
-        reuse = not overrides and cam.name in track_cache
+        reuse = track_given is not None or (not overrides and cam.name in track_cache)
         vo_job = (
             alongside.enter_context(
                 _AlongsideOdometry((files.video, size, intr, len(fdf), t0, _bridge_settings(params)))
@@ -780,7 +817,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             else None
         )
         track = (
-            track_cache[cam.name]
+            (track_given if track_given is not None else track_cache[cam.name])
             if reuse
             else _run_backend(
                 params.backend,
@@ -805,8 +842,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 stall_s=params.slam_stall_s,
             )
         )
-        if not overrides:
+        if not overrides and track_given is None:
             track_cache[cam.name] = track
+        used_tracks[cam.name] = track
         if len(track) != len(fdf) or not np.array_equal(track.frame, fdf["frame"].to_numpy()):
             raise SlamError(
                 f"camera {cam.name}: backend {params.backend!r} returned {len(track)} frames, "
@@ -946,13 +984,15 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             t_vo = time.perf_counter()
             done = vo_job.result() if vo_job is not None else odometry_cache.get(cam.name)
             if done is not None:
-                relative, vo_info = done[0], dict(done[1])
+                relative, vo_info, pair_bearings = done[0], dict(done[1]), done[2]
             else:  # not started beside SLAM, or not done (a busy machine starves nice 19)
-                relative, vo_info = workers.odometry(
+                relative, vo_info, pair_bearings = workers.odometry(
                     files.video, size, intr, len(track), t0, _bridge_settings(params)
                 )
                 vo_info["alongside"] = False
-            odometry_cache[cam.name] = (relative, dict(vo_info))  # the rotations do not depend on SLAM
+            # the rotations do not depend on SLAM
+            odometry_cache[cam.name] = (relative, dict(vo_info), pair_bearings)
+            bridge_focal[cam.name] = float(np.sqrt(intr.K[0, 0] * intr.K[1, 1]))
             timings[f"bridge_{cam.name}_s"] = time.perf_counter() - t_vo
             late = _late_tie_pose(robot, ci, relative, t0, tie) if tie != t0 else None
             if late is not None:
@@ -1039,7 +1079,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 **_bridged_quaternions(R_bridged, bridged),
             }
         )
-        timings[f"{'rescale' if reuse else 'slam'}_{cam.name}_s"] = time.perf_counter() - t_cam
+        kind = "rebridge" if track_given is not None else "rescale" if reuse else "slam"
+        timings[f"{kind}_{cam.name}_s"] = time.perf_counter() - t_cam
 
     def project_all() -> tuple[Any, NDArray[np.int64], NDArray[np.int64], str, dict[str, list[int]]]:
         """PCC projection of every camera's S0 poses over the reference camera's trajectory frames,
@@ -1055,15 +1096,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         T_meas = np.full((len(frames_traj), robot.n_cameras, 4, 4), np.nan)
         for ci, cam in enumerate(spec.cameras):
             _, t_c, T_c = s0_poses[cam.name]
-            j = (
-                np.clip(np.searchsorted(t_c, t_traj), 1, len(t_c) - 1)
-                if len(t_c) > 1
-                else np.zeros_like(t_traj)
-            )
-            if len(t_c) > 1:
-                left_closer = np.abs(t_c[j - 1] - t_traj) < np.abs(t_c[j] - t_traj)
-                j = np.where(left_closer, j - 1, j)
-            close = np.abs(t_c[j] - t_traj) <= 0.5 * period
+            j, close = _nearest(t_c, t_traj, period)
             T_meas[close, ci] = T_c[j[close]]
         res = project(T_meas, robot, lambda_R=lambdas, method=params.projection_method, max_bend_rad=max_bend)
         rejected: dict[str, list[int]] = {}
@@ -1117,7 +1150,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             record["rescaled"] = [spec.cameras[cj].name for cj in redo]
         t_retry = time.perf_counter()
         names = [name] + [spec.cameras[cj].name for cj in redo]
-        saved_cams = {c: (cam_info[c], slam_rows[c], s0_poses[c], cam_warnings[c]) for c in names}
+        saved_cams = {
+            c: (cam_info[c], slam_rows[c], s0_poses[c], cam_warnings[c], used_tracks[c]) for c in names
+        }
         saved_timings = dict(timings)
         overrides = _retry_overrides(params, cam_info[name])
         ratio_again: tuple[str, float] | None = None
@@ -1145,8 +1180,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             assert again is not None
             res, frames_traj, t_traj, ref_cam, rejected = again
         else:
-            for c, (info_c, rows_c, s0_c, warn_c) in saved_cams.items():
+            for c, (info_c, rows_c, s0_c, warn_c, track_c) in saved_cams.items():
                 cam_info[c], slam_rows[c], s0_poses[c], cam_warnings[c] = info_c, rows_c, s0_c, warn_c
+                used_tracks[c] = track_c
             timings.clear()
             timings.update(saved_timings)
         timings[f"kinematic_retry_{name}_s"] = time.perf_counter() - t_retry
@@ -1170,10 +1206,59 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 f"its move shows ({record['scale_check']}; retry "
                 + (f"{after:.2g})" if after is not None else "not scaled by the move)")
             )
-        cam_warnings[name].append(
+        late_warnings.setdefault(name, []).append(
             f"camera {name}: {'; '.join(why)}; tracked again with {overrides['n_features']} features: "
             f"kept the {'retry' if keep else 'first run'}"
         )
+    if params.bridge_lost and params.bridge_kinematic:
+        # Kinematics-aware odometry: each bridged camera's frame pairs fitted again on the baselines
+        # the PCC fit gives them (softpipe.slam.rotation.refine_on_baselines), then the bridge and
+        # the projection redone. From the first camera refined on (base to tip), every camera is
+        # processed again on its track: a distal camera's kinematic scale is fitted on the proximal
+        # camera's poses.
+        from softpipe.geometry import rotation_angle
+        from softpipe.slam.rotation import refine_on_baselines
+
+        t_kin = time.perf_counter()
+        first: int | None = None
+        period = float(np.median(np.diff(t_traj))) if len(t_traj) > 1 else 1e9
+        for k, ci in enumerate(order):
+            name = spec.cameras[ci].name
+            if name not in odometry_cache or not slam_rows[name]["bridged"].any():
+                continue
+            relative, vo_info, pair_bearings = odometry_cache[name]
+            _, t_c, _ = s0_poses[name]
+            j, close = _nearest(t_traj, t_c, period)
+            T_c = np.full((len(t_c), 4, 4), np.nan)
+            T_c[close] = np.asarray(res.T_S0_C_projected)[j[close], ci]
+            refined_rel, refined = refine_on_baselines(
+                relative, pair_bearings, _pair_baselines(T_c), bridge_focal[name]
+            )
+            if not refined.any():
+                continue
+            change = [float(rotation_angle(refined_rel[i].T @ relative[i])) for i in np.flatnonzero(refined)]
+            vo_info = {
+                **vo_info,
+                "pairs_refined_on_baselines": int(refined.sum()),
+                "refined_change_rad_median": float(np.median(change)),
+            }
+            odometry_cache[name] = (refined_rel, vo_info, pair_bearings)
+            first = k if first is None else first
+        if first is not None:
+            again_names = [spec.cameras[ci].name for ci in order[first:]]
+            kept = {
+                cn: (cam_info[cn].get("kinematic_retry"), timings.get(f"bridge_{cn}_s", 0.0))
+                for cn in again_names
+            }
+            with contextlib.ExitStack() as alongside:
+                for ci in order[first:]:
+                    process_camera(ci, {}, alongside, used_tracks[spec.cameras[ci].name])
+            for cn, (retry_record, bridge_s) in kept.items():
+                if retry_record is not None:
+                    cam_info[cn]["kinematic_retry"] = retry_record
+                timings[f"bridge_{cn}_s"] = bridge_s + timings.get(f"bridge_{cn}_s", 0.0)
+            res, frames_traj, t_traj, ref_cam, rejected = project_all()
+        timings["bridge_kinematic_s"] = time.perf_counter() - t_kin
     for ci, cam in enumerate(spec.cameras):
         bounded = frames_traj[np.asarray(res.bend_bounded)[:, robot.cameras[ci].segment]]
         cam_info[cam.name]["bend_bounded_frames"] = [int(f) for f in bounded]
@@ -1193,7 +1278,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 "tracking glitch)"
             )
     for ci in order:
-        warnings.extend(cam_warnings[spec.cameras[ci].name])
+        name = spec.cameras[ci].name
+        warnings.extend(cam_warnings[name] + late_warnings.get(name, []))
 
     shape_parts = []
     for si, seg in enumerate(robot.segments):

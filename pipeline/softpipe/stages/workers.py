@@ -209,8 +209,10 @@ def odometry(
     n: int,
     t0: int,
     bridge: dict[str, Any],
-) -> tuple[NDArray[np.float64], dict[str, Any]]:
-    """Rotation-only odometry over the trajectory: (N, 3, 3) ``R_{C_k C_{k-1}}`` (NaN up to t0).
+) -> tuple[NDArray[np.float64], dict[str, Any], list[Any]]:
+    """Rotation-only odometry over the trajectory: (N, 3, 3) ``R_{C_k C_{k-1}}`` (NaN up to t0),
+    an info dict, and each measured pair's inlier bearings (N, None elsewhere; for
+    :func:`softpipe.slam.rotation.refine_on_baselines`).
 
     ``bridge``: ``max_corners``, ``min_inliers`` and ``pair_model`` of
     :func:`softpipe.slam.rotation.relative_rotations` (the estimate stage's ``bridge_*`` params).
@@ -226,12 +228,14 @@ def odometry(
         max_corners=bridge["max_corners"],
         min_inliers=bridge["min_inliers"],
         pair_model=bridge["pair_model"],
+        keep_bearings=True,
     )
     if len(rel.R) != n - t0:
         raise SlamError(f"{video}: decoded {len(rel.R) + t0} frames for rotation odometry, the index has {n}")
     relative = np.full((n, 3, 3), np.nan)
     filled_R, filled = fill_short_gaps(rel.R)
     relative[t0 + 1 :] = filled_R[1:]
+    bearings: list[Any] = [None] * (t0 + 1) + list(rel.bearings or [None] * len(rel.R))[1:]
     measured = rel.measured[1:]
     info = {
         "pairs": len(measured),
@@ -242,7 +246,7 @@ def odometry(
         "median_inliers": float(np.median(rel.inliers[1:][measured])) if measured.any() else 0.0,
         "median_residual_rad": float(np.nanmedian(rel.residual_rad[1:])) if measured.any() else None,
     }
-    return relative, info
+    return relative, info, bearings
 
 
 def odometry_child(conn: Any, args: tuple[Any, ...]) -> None:
@@ -250,12 +254,12 @@ def odometry_child(conn: Any, args: tuple[Any, ...]) -> None:
     with contextlib.suppress(OSError):
         os.nice(19)  # only the CPU time SLAM leaves idle
 
-    def work() -> tuple[NDArray[np.float64], dict[str, Any]]:
+    def work() -> tuple[NDArray[np.float64], dict[str, Any], list[Any]]:
         t0 = time.perf_counter()
-        relative, info = odometry(*args)
+        relative, info, bearings = odometry(*args)
         info["alongside"] = True
         info["odometry_s"] = round(time.perf_counter() - t0, 3)
-        return relative, info
+        return relative, info, bearings
 
     send_result(conn, work)
 
