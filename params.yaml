@@ -9,6 +9,7 @@ estimate:
   bridge_lost: true       # frames SLAM lost: camera rotation from frame-to-frame odometry, fitted on rotation
   bridge_pair_model: essential  # each frame pair's rotation: essential (from its essential matrix) | rotation (rotation-only fit)
   bridge_kinematic: true  # refit each bridged frame pair's rotation on the translation direction the PCC fit gives it
+  bridge_fuse: true       # bridged frames weighed against every SLAM anchor through the odometry (a rotation pose graph)
   use_map_video: true     # orbslam3: feed a camera's map_video (trial.yaml) before the trial
 evaluate:
   rpe_delta_frames: 1     # RPE step

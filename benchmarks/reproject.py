@@ -61,16 +61,19 @@ def write_replay_files(slam_parquet: Path, frames_parquet: Path, out: Path) -> d
 
 
 def _camera_errors(metrics: dict[str, Any]) -> dict[str, dict[str, float | None]]:
-    return {
-        cam: {
-            "e_t_projected": m.get("projected", {}).get("e_t_percent"),
-            "e_t_slam": m.get("slam", {}).get("e_t_percent"),
-            "e_R_projected": m.get("projected", {}).get("e_R"),
-            "e_theta_z_projected": m.get("projected", {}).get("e_theta_z_rad"),
+    """Per camera the projected and SLAM errors of a metrics.json (None where a kind has no frames
+    to score, e.g. SLAM alone on a camera it kept for one frame)."""
+    out = {}
+    for cam, m in metrics.get("cameras", {}).items():
+        projected, slam = m.get("projected") or {}, m.get("slam") or {}
+        out[cam] = {
+            "e_t_projected": projected.get("e_t_percent"),
+            "e_t_slam": slam.get("e_t_percent"),
+            "e_R_projected": projected.get("e_R"),
+            "e_theta_z_projected": projected.get("e_theta_z_rad"),
             "tracked_fraction": m.get("tracked_fraction"),
         }
-        for cam, m in metrics.get("cameras", {}).items()
-    }
+    return out
 
 
 def reproject_trial(

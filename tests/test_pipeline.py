@@ -294,12 +294,16 @@ def test_a_calibration_scale_that_misplaces_the_map_video_map_is_tracked_again(
     assert len(warned) == 1 and "was 5 times what the scene depth of its move shows" in warned[0]
 
 
-@pytest.mark.parametrize(("bridge", "kinematic"), [(True, True), (True, False), (False, True)])
+@pytest.mark.parametrize(
+    ("bridge", "kinematic", "fuse"),
+    [(True, True, True), (True, True, False), (True, False, False), (False, True, True)],
+)
 def test_frames_missing_from_slam_are_bridged_by_rotation_odometry(
-    tiny_raw: Path, tmp_path: Path, bridge: bool, kinematic: bool
+    tiny_raw: Path, tmp_path: Path, bridge: bool, kinematic: bool, fuse: bool
 ) -> None:
     """A trajectory file with 20 frames cut out: rotation odometry on the video fills them, its
-    frame pairs fitted again on the baselines of the PCC fit (``bridge_kinematic``) or not."""
+    frame pairs fitted again on the baselines of the PCC fit (``bridge_kinematic``) or not, the gap
+    weighed against all the anchors (``bridge_fuse``) or chained from its ends."""
     from softpipe.geometry import matrix_from_quat_wxyz, rotation_angle
     from softpipe.sources.trajectory import Trajectory, write_tum
     from softpipe.stages.estimate import EstimateParams, run_estimate
@@ -317,7 +321,11 @@ def test_frames_missing_from_slam_are_bridged_by_rotation_odometry(
     write_tum(tum, Trajectory(t_cam[keep], T_S0_C[keep]))
     processed = tmp_path / "processed"
     params = EstimateParams(
-        backend="replay", replay={"tip": str(tum)}, bridge_lost=bridge, bridge_kinematic=kinematic
+        backend="replay",
+        replay={"tip": str(tum)},
+        bridge_lost=bridge,
+        bridge_kinematic=kinematic,
+        bridge_fuse=fuse,
     )
     res = run_estimate(interim, params, processed)
     info = res.cameras["tip"]
@@ -339,8 +347,10 @@ def test_frames_missing_from_slam_are_bridged_by_rotation_odometry(
     R_t = T_S0_C[gap.to_numpy(), :3, :3]
     err = rotation_angle(np.einsum("nji,njk->nik", R_b, R_t))
     assert err.max() < 0.01
-    # refitted on the baselines: 1.6 mrad mean against 2.5 from the rotation-only and essential fits
-    assert err.mean() < (0.002 if kinematic else 0.003)
+    # The replayed "SLAM" poses are the truth here, exact anchors: chained from the gap's ends the
+    # refitted odometry is 1.6 mrad off on average (2.5 without the refit); weighed against every
+    # anchor as SLAM poses are (bridge_fuse, 10 mrad each), it follows the odometry more: 3.8 mrad.
+    assert err.mean() < (0.005 if fuse else 0.002 if kinematic else 0.003)
     odo = info["rotation_odometry"]
     timings = json.loads((processed / "estimate.json").read_text())["timings_s"]
     if kinematic:

@@ -12,6 +12,7 @@ from softpipe.geometry import rotation_angle
 from softpipe.slam.rotation import (
     bridge_rotations,
     fill_short_gaps,
+    fuse_rotations,
     kabsch_rotation,
     refine_on_baselines,
     relative_rotations,
@@ -239,3 +240,44 @@ def test_refit_on_the_baseline_removes_the_parallax_read_as_rotation() -> None:
     assert np.isnan(out[0]).all()
     with pytest.raises(ArgumentError, match="expected \\(N, 3, 3\\), N and \\(N, 3\\)"):
         refine_on_baselines(relative, pairs[:2], baselines, 500.0)
+
+
+def test_fused_gap_is_weighed_against_every_anchor_not_the_last() -> None:
+    """SLAM tracked frames 0-29 with its rotation drifting to 20 mrad off as it lost the map, then
+    frames 30-59 are bridged. Chained from the last anchor the gap carries its 20 mrad; weighed
+    against all the anchors and the exact straight start, through odometry pairs good to 0.3 mrad,
+    it comes to about a third of that (6-7 mrad)."""
+    rng = np.random.default_rng(3)
+    n = 60
+    truth = Rotation.from_rotvec(
+        np.stack([np.zeros(n), np.linspace(0.0, 1.2, n), 0.1 * np.linspace(0, 1, n)], 1)
+    )
+    R_true = truth.as_matrix()
+    relative = np.full((n, 3, 3), np.nan)
+    for k in range(1, n):
+        noise = Rotation.from_rotvec(rng.normal(scale=3e-4, size=3)).as_matrix()
+        relative[k] = R_true[k].T @ R_true[k - 1] @ noise
+    anchors = np.full((n, 3, 3), np.nan)
+    sigma = np.full(n, np.nan)
+    for k in range(30):
+        drift = Rotation.from_rotvec([0.0, 0.02 * (k / 29) ** 2, 0.0]).as_matrix()  # the loss nearing
+        anchors[k] = R_true[k] @ drift
+        sigma[k] = 0.01
+    anchors[0], sigma[0] = R_true[0], 3e-4  # the straight start
+    init, bridged = bridge_rotations(anchors, relative)
+    assert bridged[30:].all() and not bridged[:30].any()
+    fused = fuse_rotations(init, anchors, sigma, relative)
+
+    def gap_error(R: np.ndarray) -> float:
+        return float(np.mean(rotation_angle(np.einsum("nji,njk->nik", R[30:], R_true[30:]))))
+
+    assert gap_error(init) > 0.018
+    assert gap_error(fused) < gap_error(init) / 2.5
+    # frames without a guess stay NaN; no anchor at all: the guess unchanged
+    init_cut = init.copy()
+    init_cut[45:] = np.nan
+    assert np.isnan(fuse_rotations(init_cut, anchors, sigma, relative)[45:]).all()
+    none = np.full(n, np.nan)
+    np.testing.assert_array_equal(fuse_rotations(init, np.full_like(anchors, np.nan), none, relative), init)
+    with pytest.raises(ArgumentError, match="expected \\(N, 3, 3\\), \\(N, 3, 3\\), \\(N,\\)"):
+        fuse_rotations(init, anchors, sigma[:-1], relative)

@@ -38,6 +38,11 @@ tip moves along the bend), so the rotation-only chain over-turns by tens of mrad
 two-view essential matrix cannot separate it at baselines of millimetres, the given direction can.
 The rotation-only fit, the direction from the projection, and this fit again: an alternation no
 library does, written here (the least squares by ``scipy.optimize.least_squares``).
+
+:func:`fuse_rotations` then weighs the anchors against the odometry instead of passing through
+each: the SLAM poses a tracker gives just before it loses the map (few points left) are several
+mrad off, and a chain started on the last of them carries that error through the whole gap,
+while the odometry from the straight start, through the frames SLAM tracked well, is nearer.
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation, Slerp
 
 from softpipe.errors import ArgumentError
@@ -62,6 +68,7 @@ __all__ = [
     "RelativeRotations",
     "bridge_rotations",
     "fill_short_gaps",
+    "fuse_rotations",
     "kabsch_rotation",
     "refine_on_baselines",
     "relative_rotations",
@@ -457,3 +464,101 @@ def bridge_rotations(R_anchor: FloatArray, relative: FloatArray) -> tuple[FloatA
         out[lo + np.flatnonzero(only_b)] = bwd[only_b]
         bridged[lo:hi] = f_ok | b_ok
     return out, bridged
+
+
+#: :func:`fuse_rotations`: an anchor's rotation error (rad): SLAM's tracked frames (1.6-5 mrad on
+#: average against the truth on the paper-sim short robots, up to 15-45 mrad just before a loss)
+FUSE_SLAM_RAD = 0.01
+#: ... the exactly known straight start's
+FUSE_START_RAD = 0.0003
+#: ... and a frame pair's: this much plus FUSE_PAIR_FRACTION of the pair's own rotation (0.2-0.6
+#: mrad median, and larger on fast turns, against the truth after :func:`refine_on_baselines`)
+FUSE_PAIR_RAD = 0.0003
+FUSE_PAIR_FRACTION = 0.01
+#: An anchor more than this many sigma from the fused rotation counts as a Huber outlier ...
+FUSE_HUBER = 2.0
+#: ... reweighted at most this many times.
+FUSE_ROUNDS = 5
+
+
+def _log_rotvec(R: FloatArray) -> FloatArray:
+    return np.asarray(Rotation.from_matrix(R).as_rotvec())
+
+
+def fuse_rotations(
+    R_init: FloatArray, R_anchor: FloatArray, anchor_sigma: FloatArray, relative: FloatArray
+) -> FloatArray:
+    """Orientations that weigh anchors against the frame-to-frame rotations (a rotation pose graph).
+
+    ``R_init`` (N, 3, 3): a starting guess (:func:`bridge_rotations`), NaN for frames left out;
+    ``R_anchor`` (N, 3, 3): ``R_S0_C`` measurements, NaN where none; ``anchor_sigma`` (N,): each
+    anchor's error (rad); ``relative`` (N, 3, 3): :attr:`RelativeRotations.R`. Minimises, over the
+    frames with a guess, the anchors' misfits over their sigma plus each measured pair's misfit over
+    FUSE_PAIR_RAD + FUSE_PAIR_FRACTION x its rotation, squared; an anchor further than FUSE_HUBER
+    sigma from the others' consensus is weighed down (Huber, by reweighting). Written here: a pose
+    graph of rotations only, a banded least-squares problem that ``scipy.optimize.least_squares``
+    solves with its sparsity given.
+    Returns the fused (N, 3, 3), NaN where ``R_init`` is.
+    """
+    R_init = np.asarray(R_init, dtype=np.float64)
+    n = R_init.shape[0]
+    if (
+        R_init.shape != (n, 3, 3)
+        or np.shape(R_anchor) != (n, 3, 3)
+        or np.shape(relative) != (n, 3, 3)
+        or np.shape(anchor_sigma) != (n,)
+    ):
+        raise ArgumentError(
+            "R_init, R_anchor, anchor_sigma, relative: expected (N, 3, 3), (N, 3, 3), (N,), (N, 3, 3), found "
+            f"{R_init.shape}, {np.shape(R_anchor)}, {np.shape(anchor_sigma)}, {np.shape(relative)}"
+        )
+    have = np.all(np.isfinite(R_init), axis=(1, 2))
+    out = np.full_like(R_init, np.nan)
+    idx = np.flatnonzero(have)
+    if idx.size == 0:
+        return out
+    col = {int(k): i for i, k in enumerate(idx)}
+    anchors = [int(k) for k in idx if np.all(np.isfinite(R_anchor[k])) and np.isfinite(anchor_sigma[k])]
+    pairs = [int(k) for k in idx if k - 1 in col and np.all(np.isfinite(relative[k]))]
+    if not anchors:
+        out[have] = R_init[have]
+        return out
+    A = [np.asarray(R_anchor[k]) for k in anchors]
+    w_a = np.array([1.0 / float(anchor_sigma[k]) for k in anchors])
+    rel = [np.asarray(relative[k]) for k in pairs]
+    w_p = np.array([1.0 / (FUSE_PAIR_RAD + FUSE_PAIR_FRACTION * float(rotation_angle(Rk))) for Rk in rel])
+    base = R_init[idx]
+
+    def residuals(x: FloatArray, w_anchor: FloatArray) -> FloatArray:
+        R = base @ Rotation.from_rotvec(x.reshape(-1, 3)).as_matrix()
+        r_a = _log_rotvec(np.stack(A).transpose(0, 2, 1) @ R[[col[k] for k in anchors]]) * w_anchor[:, None]
+        if not pairs:
+            return np.asarray(r_a.reshape(-1))
+        Rk = R[[col[k] for k in pairs]]
+        Rk1 = R[[col[k - 1] for k in pairs]]
+        # relative[k] = R_{C_k C_(k-1)} = R_k^T R_(k-1)
+        r_p = _log_rotvec(np.stack(rel).transpose(0, 2, 1) @ Rk.transpose(0, 2, 1) @ Rk1) * w_p[:, None]
+        return np.asarray(np.concatenate([r_a.reshape(-1), r_p.reshape(-1)]))
+
+    sparsity = lil_matrix((3 * (len(anchors) + len(pairs)), 3 * idx.size), dtype=np.int8)
+    for i, k in enumerate(anchors):
+        sparsity[3 * i : 3 * i + 3, 3 * col[k] : 3 * col[k] + 3] = 1
+    off = 3 * len(anchors)
+    for i, k in enumerate(pairs):
+        rows = slice(off + 3 * i, off + 3 * i + 3)
+        sparsity[rows, 3 * col[k] : 3 * col[k] + 3] = 1
+        sparsity[rows, 3 * col[k - 1] : 3 * col[k - 1] + 3] = 1
+    # Iteratively reweighted: plain least squares (a few evaluations; scipy's robust losses took
+    # thousands on this stiff problem), then each anchor's Huber weight from its misfit.
+    x = np.zeros(3 * idx.size)
+    huber = np.ones(len(anchors))
+    for _ in range(FUSE_ROUNDS):
+        w_anchor = w_a * np.sqrt(huber)
+        x = least_squares(residuals, x, jac_sparsity=sparsity, x_scale=1e-3, args=(w_anchor,)).x
+        misfit = np.linalg.norm(residuals(x, w_a)[: 3 * len(anchors)].reshape(-1, 3), axis=1)
+        again = np.minimum(1.0, FUSE_HUBER / np.maximum(misfit, 1e-12))
+        if np.allclose(again, huber, atol=0.01):
+            break
+        huber = again
+    out[idx] = base @ Rotation.from_rotvec(x.reshape(-1, 3)).as_matrix()
+    return out

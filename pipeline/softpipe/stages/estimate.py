@@ -143,6 +143,11 @@ class EstimateParams(BaseModel):
         "the translation the PCC fit gives it, then bridge and project again (removes the parallax "
         "the rotation-only fit reads as rotation)",
     )
+    bridge_fuse: bool = Field(
+        True,
+        description="rotation odometry: weigh every SLAM anchor against the odometry (a rotation pose "
+        "graph) for the bridged frames, instead of chaining each gap from the anchors at its ends",
+    )
     bridge_pair_model: Literal["rotation", "essential"] = Field(
         "essential",
         description="rotation odometry: a frame pair's rotation from the rotation-only fit, or from the "
@@ -522,8 +527,12 @@ def _bridge(
     posed: NDArray[np.bool_],
     t0: int,
     T_S0_C0: FloatArray,
+    fuse: bool = True,
 ) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
     """Orientations of the trajectory frames SLAM did not track, by rotation-only visual odometry.
+
+    ``fuse``: the bridged frames from :func:`softpipe.slam.rotation.fuse_rotations` over all the
+    anchors, rather than chained from the anchors at the ends of their gap.
 
     Anchors are the trajectory frames SLAM tracked (state ``ok``) whose rotation agrees with the
     odometry chained from the straight start (within ``_ANCHOR_TOL_RAD`` plus ``_ANCHOR_DRIFT_RAD``
@@ -534,7 +543,7 @@ def _bridge(
     ``rejected`` marks tracked frames dropped as anchors (their SLAM pose is not used).
     """
     from softpipe.geometry import rotation_angle
-    from softpipe.slam.rotation import bridge_rotations
+    from softpipe.slam.rotation import FUSE_SLAM_RAD, FUSE_START_RAD, bridge_rotations, fuse_rotations
 
     n = len(posed)
     step_ok: NDArray[np.bool_] = np.all(np.isfinite(relative), axis=(1, 2))
@@ -567,6 +576,14 @@ def _bridge(
     R, filled = bridge_rotations(anchors, relative)
     filled &= ~anchor_ok
     filled[:t0] = False
+    if fuse and filled.any():
+        # The gaps weighed against every anchor through the odometry, instead of chained from the
+        # anchors at their ends (softpipe.slam.rotation.fuse_rotations); the anchors keep SLAM's.
+        sigma = np.where(anchor_ok, FUSE_SLAM_RAD, np.nan)
+        sigma[t0] = FUSE_START_RAD  # the straight start (S0 is tied there)
+        R_init = R.copy()
+        R_init[:t0] = np.nan
+        R[filled] = fuse_rotations(R_init, anchors, sigma, relative)[filled]
     info = {"frames_bridged": int(filled.sum()), "tracked_frames_rejected": int(rejected.sum())}
     return R, filled, rejected, info
 
@@ -1008,7 +1025,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         if bridge:
             assert relative is not None
             t_vo = time.perf_counter()
-            R_bridged, bridged, rejected, more = _bridge(relative, T_S0, track.state, posed, t0, T_S0_C0)
+            R_bridged, bridged, rejected, more = _bridge(
+                relative, T_S0, track.state, posed, t0, T_S0_C0, params.bridge_fuse
+            )
             vo_info.update(more)
             T_meas = T_S0.copy()
             T_meas[rejected] = np.nan
