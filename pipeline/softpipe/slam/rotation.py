@@ -467,7 +467,9 @@ def bridge_rotations(R_anchor: FloatArray, relative: FloatArray) -> tuple[FloatA
 
 
 #: :func:`fuse_rotations`: an anchor's rotation error (rad): SLAM's tracked frames (1.6-5 mrad on
-#: average against the truth on the paper-sim short robots, up to 15-45 mrad just before a loss)
+#: average against the truth on the paper-sim short robots, up to 15-45 mrad just before a loss;
+#: 3 mrad, not reweighted, gave a mean projected e_t of 0.118 % on the 63 trials of
+#: docs/results.md, first section; 10, reweighted, 0.105)
 FUSE_SLAM_RAD = 0.01
 #: ... the exactly known straight start's
 FUSE_START_RAD = 0.0003
@@ -495,9 +497,10 @@ def fuse_rotations(
     anchor's error (rad); ``relative`` (N, 3, 3): :attr:`RelativeRotations.R`. Minimises, over the
     frames with a guess, the anchors' misfits over their sigma plus each measured pair's misfit over
     FUSE_PAIR_RAD + FUSE_PAIR_FRACTION x its rotation, squared; an anchor further than FUSE_HUBER
-    sigma from the others' consensus is weighed down (Huber, by reweighting). Written here: a pose
-    graph of rotations only, a banded least-squares problem that ``scipy.optimize.least_squares``
-    solves with its sparsity given.
+    sigma from the others' consensus is weighed down (Huber, by reweighting). A pose graph of
+    rotations only: gtsam (an optional extra here) would solve it too; the bridge runs on every
+    install, so it is set up here as the banded least-squares problem it is and solved by
+    ``scipy.optimize.least_squares`` with its sparsity given (0.1 s for 120 frames).
     Returns the fused (N, 3, 3), NaN where ``R_init`` is.
     """
     R_init = np.asarray(R_init, dtype=np.float64)
