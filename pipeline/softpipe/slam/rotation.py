@@ -59,7 +59,7 @@ from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation, Slerp
 
 from softpipe.errors import ArgumentError
-from softpipe.geometry import rotation_angle
+from softpipe.geometry import rotation_angle, skew
 from softpipe.visual_rate import track_corners
 
 FloatArray = NDArray[np.float64]
@@ -311,14 +311,10 @@ def relative_rotations(
 BASELINE_MIN_M = 1e-4
 
 
-def _skew(t: FloatArray) -> FloatArray:
-    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-
-
 def _sampson(R: FloatArray, t_hat: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
     """Sampson distances (m,) of bearings ``a`` -> ``b`` to the essential matrix ``[t_hat]x R``, in
     normalised image units (both bearings scaled to z = 1)."""
-    E = _skew(t_hat) @ R
+    E = skew(t_hat) @ R
     xa = a / a[:, 2:]
     xb = b / b[:, 2:]
     Ea = xa @ E.T

@@ -738,9 +738,11 @@ def _nearest(
 def _pair_baselines(T: FloatArray) -> FloatArray:
     """(N, 3): the translation of ``T_{C_k C_{k-1}}`` for consecutive camera poses ``T`` (N, 4, 4)
     in S0, ``R_k^T (p_{k-1} - p_k)``; NaN where either pose is missing (and for k = 0)."""
+    from softpipe.geometry import invert_transform
+
     out = np.full((len(T), 3), np.nan)
     if len(T) > 1:
-        out[1:] = np.einsum("nji,nj->ni", T[1:, :3, :3], T[:-1, :3, 3] - T[1:, :3, 3])
+        out[1:] = (invert_transform(T[1:]) @ T[:-1])[:, :3, 3]
     return out
 
 
