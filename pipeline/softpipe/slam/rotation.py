@@ -522,31 +522,33 @@ def fuse_rotations(
     if not anchors:
         out[have] = R_init[have]
         return out
-    A = [np.asarray(R_anchor[k]) for k in anchors]
-    w_a = np.array([1.0 / float(anchor_sigma[k]) for k in anchors])
-    rel = [np.asarray(relative[k]) for k in pairs]
-    w_p = np.array([1.0 / (FUSE_PAIR_RAD + FUSE_PAIR_FRACTION * float(rotation_angle(Rk))) for Rk in rel])
+    A_T = np.asarray(R_anchor)[anchors].transpose(0, 2, 1)
+    w_a = 1.0 / np.asarray(anchor_sigma, dtype=np.float64)[anchors]
+    rel = np.asarray(relative)[pairs]
+    rel_T = rel.transpose(0, 2, 1)
+    w_p = 1.0 / (FUSE_PAIR_RAD + FUSE_PAIR_FRACTION * rotation_angle(rel))
+    at_a = [col[k] for k in anchors]
+    at_k = [col[k] for k in pairs]
+    at_k1 = [col[k - 1] for k in pairs]
     base = R_init[idx]
 
     def residuals(x: FloatArray, w_anchor: FloatArray) -> FloatArray:
         R = base @ Rotation.from_rotvec(x.reshape(-1, 3)).as_matrix()
-        r_a = _log_rotvec(np.stack(A).transpose(0, 2, 1) @ R[[col[k] for k in anchors]]) * w_anchor[:, None]
+        r_a = _log_rotvec(A_T @ R[at_a]) * w_anchor[:, None]
         if not pairs:
             return np.asarray(r_a.reshape(-1))
-        Rk = R[[col[k] for k in pairs]]
-        Rk1 = R[[col[k - 1] for k in pairs]]
         # relative[k] = R_{C_k C_(k-1)} = R_k^T R_(k-1)
-        r_p = _log_rotvec(np.stack(rel).transpose(0, 2, 1) @ Rk.transpose(0, 2, 1) @ Rk1) * w_p[:, None]
+        r_p = _log_rotvec(rel_T @ R[at_k].transpose(0, 2, 1) @ R[at_k1]) * w_p[:, None]
         return np.asarray(np.concatenate([r_a.reshape(-1), r_p.reshape(-1)]))
 
     sparsity = lil_matrix((3 * (len(anchors) + len(pairs)), 3 * idx.size), dtype=np.int8)
-    for i, k in enumerate(anchors):
-        sparsity[3 * i : 3 * i + 3, 3 * col[k] : 3 * col[k] + 3] = 1
+    for i, c in enumerate(at_a):
+        sparsity[3 * i : 3 * i + 3, 3 * c : 3 * c + 3] = 1
     off = 3 * len(anchors)
-    for i, k in enumerate(pairs):
+    for i, (c, c1) in enumerate(zip(at_k, at_k1, strict=True)):
         rows = slice(off + 3 * i, off + 3 * i + 3)
-        sparsity[rows, 3 * col[k] : 3 * col[k] + 3] = 1
-        sparsity[rows, 3 * col[k - 1] : 3 * col[k - 1] + 3] = 1
+        sparsity[rows, 3 * c : 3 * c + 3] = 1
+        sparsity[rows, 3 * c1 : 3 * c1 + 3] = 1
     # Iteratively reweighted: plain least squares (a few evaluations; scipy's robust losses took
     # thousands on this stiff problem), then each anchor's Huber weight from its misfit.
     x = np.zeros(3 * idx.size)

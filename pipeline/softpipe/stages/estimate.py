@@ -777,9 +777,10 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     # camera's kinematic retry is not tracked again.
     track_cache: dict[str, Any] = {}
     cam_warnings: dict[str, list[str]] = {}
-    # Warnings of the checks after a camera's processing (the kinematic retry): kept when the
-    # camera is processed again on the same track.
+    # Warnings and estimate.json entries of the checks after a camera's processing (the kinematic
+    # retry): kept apart, so that processing the camera again on the same track keeps them.
     late_warnings: dict[str, list[str]] = {}
+    late_info: dict[str, dict[str, Any]] = {}
     slam_rows: dict[str, pd.DataFrame] = {}
     used_tracks: dict[str, Any] = {}  # the SLAM track each camera's current poses come from
     bridge_focal: dict[str, float] = {}  # focal length [px] of the frames the odometry measured
@@ -1207,7 +1208,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             timings.clear()
             timings.update(saved_timings)
         timings[f"kinematic_retry_{name}_s"] = time.perf_counter() - t_retry
-        cam_info[name]["kinematic_retry"] = {
+        late_info.setdefault(name, {})["kinematic_retry"] = {
             **record,
             "done": True,
             "orbslam3": overrides,
@@ -1267,19 +1268,16 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             first = k if first is None else first
         if first is not None:
             again_names = [spec.cameras[ci].name for ci in order[first:]]
-            kept = {
-                cn: (cam_info[cn].get("kinematic_retry"), timings.get(f"bridge_{cn}_s", 0.0))
-                for cn in again_names
-            }
+            bridge_s = {cn: timings.get(f"bridge_{cn}_s", 0.0) for cn in again_names}
             with contextlib.ExitStack() as alongside:
                 for ci in order[first:]:
                     process_camera(ci, {}, alongside, used_tracks[spec.cameras[ci].name])
-            for cn, (retry_record, bridge_s) in kept.items():
-                if retry_record is not None:
-                    cam_info[cn]["kinematic_retry"] = retry_record
-                timings[f"bridge_{cn}_s"] = bridge_s + timings.get(f"bridge_{cn}_s", 0.0)
+            for cn, first_s in bridge_s.items():
+                timings[f"bridge_{cn}_s"] = first_s + timings.get(f"bridge_{cn}_s", 0.0)
             res, frames_traj, t_traj, ref_cam, rejected = project_all()
         timings["bridge_kinematic_s"] = time.perf_counter() - t_kin
+    for name, entries in late_info.items():
+        cam_info[name].update(entries)
     for ci, cam in enumerate(spec.cameras):
         bounded = frames_traj[np.asarray(res.bend_bounded)[:, robot.cameras[ci].segment]]
         cam_info[cam.name]["bend_bounded_frames"] = [int(f) for f in bounded]

@@ -235,7 +235,8 @@ def odometry(
     relative = np.full((n, 3, 3), np.nan)
     filled_R, filled = fill_short_gaps(rel.R)
     relative[t0 + 1 :] = filled_R[1:]
-    bearings: list[Any] = [None] * (t0 + 1) + list(rel.bearings or [None] * len(rel.R))[1:]
+    assert rel.bearings is not None  # keep_bearings
+    bearings: list[Any] = [None] * (t0 + 1) + rel.bearings[1:]
     measured = rel.measured[1:]
     info = {
         "pairs": len(measured),
