@@ -364,6 +364,101 @@ def test_frames_missing_from_slam_are_bridged_by_rotation_odometry(
     assert (shape.loc[cut, "dl"] == 0.0).all()
 
 
+def test_pose_jumps_are_told_from_spikes_fast_motion_and_gaps() -> None:
+    """A wandering track with 2 mm of noise, steps of about 5 cm a frame: a shift of 1.5 (30 steps)
+    that stays, one that returns 50 frames later, and one spread over three frames are found at the
+    largest step; one- and two-frame spikes of the same size, a start from rest, a reversal and a
+    gap are not."""
+    from softpipe.stages.estimate import JUMP_SKIP, _pose_jumps
+
+    rng = np.random.default_rng(0)
+    n = 300
+    t = np.arange(n)
+    wander = 0.5 * np.stack([np.sin(t / 20.0), np.cos(t / 13.0), 0.3 * np.sin(t / 7.0)], axis=1)
+    wander += rng.normal(0.0, 0.002, wander.shape)
+
+    def found(p: np.ndarray, posed: np.ndarray | None = None) -> tuple[list[int], list[int]]:
+        T = np.tile(np.eye(4), (n, 1, 1))
+        T[:, :3, 3] = p
+        off, jumps = _pose_jumps(T, np.ones(n, dtype=bool) if posed is None else posed, 10)
+        return [j["after_frame"] for j in jumps], list(np.flatnonzero(off))
+
+    stays = wander.copy()
+    stays[150:, 0] += 1.5
+    assert found(stays) == ([149], list(range(150 - JUMP_SKIP, n)))
+    back = wander.copy()
+    back[150:200, 0] += 1.5
+    assert found(back) == ([149, 199], list(range(150 - JUMP_SKIP, 200 + JUMP_SKIP)))
+    spread = wander.copy()
+    spread[150:153, 0] += [0.3, 0.6, 1.4]
+    spread[153:, 0] += 1.5
+    assert found(spread)[0] == [151]  # its largest step, 0.8 of the 1.5
+    for frames in ([150], [150, 151]):
+        spike = wander.copy()
+        spike[frames, 0] += 1.5
+        assert found(spike) == ([], [])
+    still = rng.normal(0.0, 0.0005, (n, 3))
+    start = still.copy()
+    start[100:, 0] += 0.01 * (t[100:] - 100)
+    reverse = still.copy()
+    reverse[:, 0] += 0.02 * np.where(t < 150, t, 300 - t)
+    assert found(start) == found(reverse) == ([], [])
+    gap = np.ones(n, dtype=bool)
+    gap[140:160] = False
+    shifted = wander.copy()
+    shifted[160:, 0] += 1.5  # after a gap: not seen
+    assert found(shifted, gap) == ([], [])
+
+
+@pytest.mark.parametrize("reject", [True, False])
+def test_a_pose_jump_that_stays_is_bridged(tiny_raw: Path, tmp_path: Path, reject: bool) -> None:
+    """Truth poses moved by 5 cm and 5 degrees from frame 66 on (ORB-SLAM3 re-placing a camera it
+    keeps tracking): the frames from just before the jump on are bridged by the rotation odometry
+    and the bending there follows the truth; used as tracked, the bending is off by the 5 degrees."""
+    from scipy.spatial.transform import Rotation
+
+    from softpipe.sources.trajectory import Trajectory, write_tum
+    from softpipe.stages.estimate import JUMP_SKIP, EstimateParams, run_estimate
+    from softpipe.stages.ingest import IngestParams, run_ingest
+
+    interim = tmp_path / "interim"
+    run_ingest(tiny_raw / "tiny", IngestParams(), interim)
+    frames = pd.read_parquet(interim / "frames.parquet").sort_values("frame")
+    truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
+    T = transform_from_pose7(truth[POSE].to_numpy())
+    after = truth["frame"].to_numpy() >= 66
+    shift = np.eye(4)
+    shift[:3, :3] = Rotation.from_rotvec(np.radians(5.0) * np.array([0.6, 0.8, 0.0])).as_matrix()
+    shift[:3, 3] = [0.03, -0.04, 0.0]
+    T[after] = shift @ T[after]
+    tum = tmp_path / "tip.tum"
+    write_tum(tum, Trajectory(frames["t_camera_ns"].to_numpy()[truth["frame"].to_numpy()], T))
+    processed = tmp_path / "processed"
+    params = EstimateParams(backend="replay", replay={"tip": str(tum)}, reject_jumps=reject)
+    res = run_estimate(interim, params, processed)
+    info = res.cameras["tip"]
+    shape = pd.read_parquet(processed / "shape.parquet").set_index("frame")
+    q = pd.read_parquet(tiny_raw / "tiny" / "truth" / "q.parquet").set_index("frame").loc[shape.index]
+    bend = np.hypot(shape["dx"] - q["dx"], shape["dy"] - q["dy"])
+    late = shape.index >= 66
+    assert bend[~late].max() < 1e-3
+    if not reject:
+        assert info["jumps"] == [] and info["frames_off_after_jump"] == 0
+        assert bend[late].mean() > 2e-3
+        return
+    (jump,) = info["jumps"]
+    assert (jump["after_frame"], jump["before_frame"]) == (65, 66)
+    assert jump["size_m"] == pytest.approx(0.05, rel=0.2)  # the shift, give or take the motion
+    slam = pd.read_parquet(processed / "slam.parquet").set_index("frame")
+    off = slam.index[slam["bridged"]]
+    assert list(off) == list(range(66 - JUMP_SKIP, int(slam.index.max()) + 1))
+    assert info["frames_off_after_jump"] == len(off)
+    assert slam.loc[70, "s0_qw"] == slam.loc[70, "s0_qw"]  # SLAM's own pose is still written there
+    assert bend[late].max() < 1e-3
+    said = f"SLAM's pose jumps by {jump['size_m'] * 1000:.0f} mm after frame 65"
+    assert any(said in w and f"{len(off)} frame(s) at and after it taken as lost" in w for w in res.warnings)
+
+
 @pytest.mark.parametrize("reject", [True, False])
 def test_a_one_frame_translation_glitch_is_fitted_on_rotation(
     tiny_raw: Path, tmp_path: Path, reject: bool

@@ -117,7 +117,7 @@ def detect_board(gray: NDArray[np.uint8], pattern: tuple[int, int]) -> NDArray[n
     pts = np.asarray(corners, np.float32).reshape(-1, 1, 2)
     if s < 1.0:
         # Corners found at reduced size are only as good as that size; refine at full resolution.
-        pts = (pts + 0.5) / s - 0.5
+        pts = ((pts + 0.5) / s - 0.5).astype(np.float32)
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
         # The search window grows with the squares' size in the image (a wider window averages
         # more edge pixels) but stays well inside one square so no neighbouring corner enters it.

@@ -89,6 +89,12 @@ class EstimateParams(BaseModel):
         "translation the PCC model fits far worse than the trial's others (a one-frame tracking glitch) "
         "is fitted on the pose halfway between its neighbours'; false: every tracked pose is used as is",
     )
+    reject_jumps: bool = Field(
+        True,
+        description="a camera whose SLAM position jumps between two tracked frames (far beyond what its "
+        "motion on either side extrapolates to) and stays off: the frames after the jump are not used "
+        "as SLAM poses (bridged by the rotation odometry where bridge_lost); false: used as tracked",
+    )
     use_map_video: bool = Field(
         True,
         description="orbslam3: feed a camera's map_video (trial.yaml) before its trial video, so that the "
@@ -638,6 +644,96 @@ def _translation_glitches(T: FloatArray, f_t: FloatArray) -> NDArray[np.bool_]:
     return out
 
 
+#: A jump in a camera's SLAM track: between two consecutive tracked frames, the positions
+#: extrapolated to their midpoint from the JUMP_WINDOW tracked frames on either side (the JUMP_SKIP
+#: frames next to the boundary left out, so that a jump spread over a few frames falls between the
+#: windows) disagree by more than JUMP_STEPS times the larger of the trajectory's median step and the
+#: median steps of the two windows. A camera moving smoothly, however fast, extrapolates to within a
+#: few steps; ORB-SLAM3 re-placing a tracked camera (its pose and map shifted, every frame still
+#: ``ok``) does not.
+JUMP_WINDOW = 6
+JUMP_SKIP = 2
+JUMP_STEPS = 12.0
+
+
+def _robust_extrapolation(f: FloatArray, p: FloatArray, at: float) -> FloatArray:
+    """(3,): the position at frame ``at`` of the straight line through positions ``p`` (W, 3) at frames
+    ``f`` (W,), its velocity and offset both medians (so that one stray frame does not move it)."""
+    v = np.median(np.diff(p, axis=0) / np.diff(f)[:, None], axis=0)
+    return np.median(p + v * (at - f)[:, None], axis=0)
+
+
+def _pose_jumps(
+    T: FloatArray, posed: NDArray[np.bool_], t0: int
+) -> tuple[NDArray[np.bool_], list[dict[str, Any]]]:
+    """Frames of one camera's SLAM track (from ``t0`` on) placed off by a jump that did not return.
+
+    ``T`` (N, 4, 4) SLAM poses, ``posed`` (N,) the frames whose pose is used. Jumps are found as
+    :data:`JUMP_STEPS` says (scale-free: the threshold is a ratio of steps), over runs of consecutive
+    tracked frames only (a jump across a gap is not seen); the track from ``t0`` to the
+    first jump is the reference, and each later stretch carries the sum of the jumps before it. A
+    stretch whose offset is above the threshold of its jumps is off (a jump back to the reference
+    frees the stretch after it); the :data:`JUMP_SKIP` frames at each side of a jump are off with it.
+    Returns ``(off, jumps)``: ``off`` (N,) bool, ``jumps`` a list of ``{"after_frame", "before_frame",
+    "size", "steps"}`` (``size`` in SLAM units, ``steps`` in the median steps the threshold counts).
+    """
+    n = len(posed)
+    off = np.zeros(n, dtype=bool)
+    idx = np.flatnonzero(posed[t0:]) + t0
+    w, s = JUMP_WINDOW, JUMP_SKIP
+    if idx.size < 2 * (w + s) + 2:
+        return off, []
+    p = T[idx, :3, 3]
+    f = idx.astype(float)
+    step = np.linalg.norm(np.diff(p, axis=0), axis=1) / np.diff(f)
+    typical = float(np.median(step))
+    gaps: list[tuple[int, FloatArray, float, float]] = []  # boundary after idx[j], offset, ratio, floor
+    for j in range(s + w - 1, idx.size - s - w):
+        if f[j + s + w] - f[j - s - w + 1] != 2 * (s + w) - 1:
+            continue  # only over consecutive frames: a line extrapolated across a gap drifts off
+        left = slice(j - s - w + 1, j - s + 1)
+        right = slice(j + s + 1, j + s + w + 1)
+        at = 0.5 * (f[j] + f[j + 1])
+        jump = _robust_extrapolation(f[right], p[right], at) - _robust_extrapolation(f[left], p[left], at)
+        near = (np.median(step[j - s - w + 1 : j - s]), np.median(step[j + s + 1 : j + s + w]))
+        floor = max(typical, float(near[0]), float(near[1]), 1e-12)
+        gaps.append((j, jump, float(np.linalg.norm(jump)) / floor, floor))
+    ratios = np.array([g[2] for g in gaps])
+    jumps: list[dict[str, Any]] = []
+    # one jump per run of boundaries above the threshold (a jump lifts the boundaries near it too)
+    above = ratios > JUMP_STEPS
+    k = 0
+    offset = np.zeros(3)
+    marks: list[tuple[int, FloatArray, float]] = []
+    while k < len(gaps):
+        if not above[k]:
+            k += 1
+            continue
+        end = k
+        while end + 1 < len(gaps) and above[end + 1] and gaps[end + 1][0] == gaps[end][0] + 1:
+            end += 1
+        # the jump itself: the largest step among them
+        best = k + int(np.argmax([step[gaps[i][0]] for i in range(k, end + 1)]))
+        j, jump, ratio, floor = gaps[best]
+        offset = offset + jump
+        marks.append((j, offset.copy(), floor))
+        jumps.append(
+            {
+                "after_frame": int(idx[j]),
+                "before_frame": int(idx[j + 1]),
+                "size": float(np.linalg.norm(jump)),
+                "steps": round(ratio, 1),
+            }
+        )
+        k = end + 1
+    for m, (j, total, floor) in enumerate(marks):
+        stop = marks[m + 1][0] - s + 1 if m + 1 < len(marks) else idx.size
+        off[idx[j - s + 1 : j + s + 1]] = True
+        if np.linalg.norm(total) > JUMP_STEPS * floor:
+            off[idx[j + 1 : max(stop, j + 1)]] = True
+    return off, jumps
+
+
 def _shown(frames: Any, most: int = 8) -> str:
     """The first ``most`` frame numbers of ``frames`` for a warning, "..." after them when there are more."""
     return ", ".join(str(int(f)) for f in frames[:most]) + (", ..." if len(frames) > most else "")
@@ -886,6 +982,10 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 "check the video's texture and lighting, the intrinsics, or try another backend"
             )
         tie = t0 + int(traj_posed[0])
+        jumped = np.zeros(len(track), dtype=bool)
+        jumps: list[dict[str, Any]] = []
+        if params.reject_jumps:
+            jumped, jumps = _pose_jumps(track.T_slam_C, posed, tie)
         if tie != t0:
             cam_w.append(
                 f"camera {cam.name}: not tracked at t0 (frame {t0}); S0 tied at frame {tie} instead, "
@@ -901,8 +1001,11 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 f"{trial.yaml_path}: estimate.scale is 'calibration' but cameras[{ci}] has no "
                 "calibration.baseline_m"
             )
-        T_slam = track.T_slam_C.copy()
-        T_slam[~posed] = np.nan
+        T_slam_all = track.T_slam_C.copy()
+        T_slam_all[~posed] = np.nan  # slam.parquet's S0 poses: every frame SLAM posed
+        posed &= ~jumped
+        T_slam = T_slam_all.copy()
+        T_slam[jumped] = np.nan  # the scale and the measurements: the frames before a jump
         depth = (dict(track.info).get("wide_start") or {}).get("scene_depth_m")
         map_first = bool((dict(track.info).get("map_video") or {}).get("used"))
         # SLAM depth of the points tracked during the move (does not depend on the scale)
@@ -994,7 +1097,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                     "inconsistent with the PCC model); treat this camera's translation as unreliable"
                 )
         T_S0_C0 = align.initial_camera_pose(robot, ci)
-        bridge = params.bridge_lost and not (track.state[t0:] == "ok").all()
+        bridge = params.bridge_lost and (not (track.state[t0:] == "ok").all() or jumped.any())
         relative: FloatArray | None = None
         vo_info: dict[str, Any] = {}
         T_tie = T_S0_C0
@@ -1021,8 +1124,20 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                     f"camera {cam.name}: S0 tied at frame {tie} to the pose the rotation odometry gives "
                     "there (chained from the straight start at t0)"
                 )
-        T_S0 = align.slam_to_s0(T_slam, T_tie, scale, tie)
-        T_meas = T_S0
+        T_S0 = align.slam_to_s0(T_slam_all, T_tie, scale, tie)
+        T_meas = T_S0.copy()
+        T_meas[jumped] = np.nan
+        if jumps:
+            for jump in jumps:
+                jump["size_m"] = jump.pop("size") * float(scale)
+            cam_w.append(
+                f"camera {cam.name}: SLAM's pose jumps by "
+                + ", ".join(f"{j['size_m'] * 1000:.0f} mm after frame {j['after_frame']}" for j in jumps)
+                + f" while tracking ({jumps[0]['steps']:g} times its usual step"
+                + (" or more" if len(jumps) > 1 else "")
+                + f"); {int(jumped.sum())} frame(s) at and after it taken as lost "
+                + ("(bridged by the rotation odometry)" if params.bridge_lost else "(not fitted)")
+            )
         bridged = np.zeros(len(track), dtype=bool)
         R_bridged = np.full((len(track), 3, 3), np.nan)
         if bridge:
@@ -1032,7 +1147,6 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 relative, T_S0, track.state, posed, t0, T_S0_C0, params.bridge_fuse
             )
             vo_info.update(more)
-            T_meas = T_S0.copy()
             T_meas[rejected] = np.nan
             T_meas[bridged] = _rotation_only(R_bridged[bridged])  # the projection fits these on rotation
             timings[f"bridge_{cam.name}_s"] += time.perf_counter() - t_vo
@@ -1053,6 +1167,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             "tracked_fraction_fed": float(
                 np.mean(track.state[traj][(track.frame[traj] - t0) % stride == 0] == "ok")
             ),
+            "jumps": json_safe(jumps),
+            "frames_off_after_jump": int(jumped.sum()),
             "bridged_fraction": float(np.mean(bridged[traj])),
             "covered_fraction": float(np.mean((posed | bridged)[traj])),
             "rotation_odometry": json_safe(vo_info),
