@@ -455,8 +455,45 @@ def test_a_pose_jump_that_stays_is_bridged(tiny_raw: Path, tmp_path: Path, rejec
     assert info["frames_off_after_jump"] == len(off)
     assert slam.loc[70, "s0_qw"] == slam.loc[70, "s0_qw"]  # SLAM's own pose is still written there
     assert bend[late].max() < 1e-3
+    assert info["jump_check"]["kept"] == "bridged"  # the track after it is 5 cm from the kinematics
+    assert info["jump_check"]["off_from_fit_m"] == pytest.approx(0.05, rel=0.3)
     said = f"SLAM's pose jumps by {jump['size_m'] * 1000:.0f} mm after frame 65"
     assert any(said in w and f"{len(off)} frame(s) at and after it taken as lost" in w for w in res.warnings)
+
+
+def test_a_jump_that_corrects_a_drift_keeps_the_track_after_it(tiny_raw: Path, tmp_path: Path) -> None:
+    """Truth poses drifting away to 6 cm over frames 36-65, then back on the truth from frame 66 (SLAM
+    closing a loop): the jump is found, the track after it agrees with the PCC fit made without it,
+    and it is used as tracked, not bridged."""
+    from softpipe.sources.trajectory import Trajectory, write_tum
+    from softpipe.stages.estimate import EstimateParams, run_estimate
+    from softpipe.stages.ingest import IngestParams, run_ingest
+
+    interim = tmp_path / "interim"
+    run_ingest(tiny_raw / "tiny", IngestParams(), interim)
+    frames = pd.read_parquet(interim / "frames.parquet").sort_values("frame")
+    truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
+    T = transform_from_pose7(truth[POSE].to_numpy())
+    f = truth["frame"].to_numpy()
+    drift = np.clip((f - 35) / 30.0, 0.0, 1.0) * (f < 66)
+    T[:, :3, 3] += np.outer(drift, [0.0, 0.036, -0.048])
+    tum = tmp_path / "tip.tum"
+    write_tum(tum, Trajectory(frames["t_camera_ns"].to_numpy()[f], T))
+    processed = tmp_path / "processed"
+    res = run_estimate(interim, EstimateParams(backend="replay", replay={"tip": str(tum)}), processed)
+    info = res.cameras["tip"]
+    (jump,) = info["jumps"]
+    assert jump["before_frame"] == 66 and jump["size_m"] == pytest.approx(0.06, rel=0.2)
+    assert info["jump_check"]["kept"] == "slam" and info["jump_check"]["off_from_fit_m"] < 0.01
+    assert info["frames_off_after_jump"] == 0 and info["bridged_fraction"] == 0.0
+    slam = pd.read_parquet(processed / "slam.parquet")
+    assert not slam["bridged"].any()
+    assert any("SLAM corrected its own drift there" in w for w in res.warnings)
+    assert not any("taken as lost" in w for w in res.warnings)
+    shape = pd.read_parquet(processed / "shape.parquet").set_index("frame")
+    q = pd.read_parquet(tiny_raw / "tiny" / "truth" / "q.parquet").set_index("frame").loc[shape.index]
+    late = shape.index >= 66
+    assert np.abs(shape["dl"] - q["dl"])[late].max() < 1e-3  # fitted on the right SLAM poses again
 
 
 @pytest.mark.parametrize("reject", [True, False])

@@ -734,6 +734,55 @@ def _pose_jumps(
     return off, jumps
 
 
+#: The track after a jump is SLAM's correction of its own drift, and used, when it lies less than
+#: this fraction of the jump (median over its frames) from the PCC fit made without it.
+JUMP_AGREE = 0.5
+
+
+def _check_jumps(
+    order: list[tuple[int, str]],
+    jump_off: dict[str, NDArray[np.bool_]],
+    cam_info: dict[str, dict[str, Any]],
+    slam_rows: dict[str, pd.DataFrame],
+    s0_poses: dict[str, tuple[Any, Any, FloatArray]],
+    res: Any,
+    t_traj: NDArray[np.int64],
+) -> int | None:
+    """Which side of each camera's jumps was off, from the projection made with the frames after them
+    bridged (:func:`_pose_jumps` takes the track from the tie frame as the reference).
+
+    A jump is also what SLAM does when it corrects a drift (a loop closed, the camera relocalised in
+    its map): the track after it is then the right one, and where the PCC fit made without it puts
+    the camera. Per camera with frames off, ``cam_info[name]["jump_check"]`` gets the median distance
+    of their SLAM positions from the fitted ones and ``kept``: ``"slam"`` when that is below
+    :data:`JUMP_AGREE` times the smallest jump, else ``"bridged"``. Returns the index in ``order`` of
+    the first camera to process again (its frames after the jump used), or None. ``order``: (index in
+    the trial's cameras, name) in the order the cameras are processed.
+    """
+    period = float(np.median(np.diff(t_traj))) if len(t_traj) > 1 else 1e9
+    first: int | None = None
+    for k, (ci, name) in enumerate(order):
+        off = jump_off.get(name)
+        if off is None or not off.any():
+            continue
+        _, t_c, _ = s0_poses[name]
+        j, close = _nearest(t_traj, t_c, period)
+        fitted = np.full((len(t_c), 3), np.nan)
+        fitted[close] = np.asarray(res.T_S0_C_projected)[j[close], ci, :3, 3]
+        slam = slam_rows[name][["s0_tx", "s0_ty", "s0_tz"]].to_numpy()
+        d = np.linalg.norm(slam - fitted, axis=1)[off]
+        d = d[np.isfinite(d)]
+        if d.size == 0:
+            continue
+        smallest = min(jump["size_m"] for jump in cam_info[name]["jumps"])
+        median = float(np.median(d))
+        agree = median < JUMP_AGREE * smallest
+        cam_info[name]["jump_check"] = {"off_from_fit_m": median, "kept": "slam" if agree else "bridged"}
+        if agree and first is None:
+            first = k
+    return first
+
+
 def _shown(frames: Any, most: int = 8) -> str:
     """The first ``most`` frame numbers of ``frames`` for a warning, "..." after them when there are more."""
     return ", ".join(str(int(f)) for f in frames[:most]) + (", ..." if len(frames) > most else "")
@@ -877,6 +926,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     # retry): kept apart, so that processing the camera again on the same track keeps them.
     late_warnings: dict[str, list[str]] = {}
     late_info: dict[str, dict[str, Any]] = {}
+    jump_off: dict[str, NDArray[np.bool_]] = {}  # per camera, the frames a jump took off (reject_jumps)
+    jumps_used: set[str] = set()  # cameras whose track after a jump agreed with the kinematics
     slam_rows: dict[str, pd.DataFrame] = {}
     used_tracks: dict[str, Any] = {}  # the SLAM track each camera's current poses come from
     bridge_focal: dict[str, float] = {}  # focal length [px] of the frames the odometry measured
@@ -986,6 +1037,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         jumps: list[dict[str, Any]] = []
         if params.reject_jumps:
             jumped, jumps = _pose_jumps(track.T_slam_C, posed, tie)
+            if cam.name in jumps_used:
+                jumped[:] = False
+            jump_off[cam.name] = jumped
         if tie != t0:
             cam_w.append(
                 f"camera {cam.name}: not tracked at t0 (frame {t0}); S0 tied at frame {tie} instead, "
@@ -1127,9 +1181,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         T_S0 = align.slam_to_s0(T_slam_all, T_tie, scale, tie)
         T_meas = T_S0.copy()
         T_meas[jumped] = np.nan
-        if jumps:
-            for jump in jumps:
-                jump["size_m"] = jump.pop("size") * float(scale)
+        for jump in jumps:
+            jump["size_m"] = jump.pop("size") * float(scale)
+        if jumped.any():
             cam_w.append(
                 f"camera {cam.name}: SLAM's pose jumps by "
                 + ", ".join(f"{j['size_m'] * 1000:.0f} mm after frame {j['after_frame']}" for j in jumps)
@@ -1348,6 +1402,34 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             f"camera {name}: {'; '.join(why)}; tracked again with {overrides['n_features']} features: "
             f"kept the {'retry' if keep else 'first run'}"
         )
+    if params.reject_jumps and any(off.any() for off in jump_off.values()):
+        redo_from = _check_jumps(
+            [(ci, spec.cameras[ci].name) for ci in order],
+            jump_off,
+            cam_info,
+            slam_rows,
+            s0_poses,
+            res,
+            t_traj,
+        )
+        for name in jump_off:
+            record = cam_info[name].pop("jump_check", None)
+            if record is None:
+                continue
+            late_info.setdefault(name, {})["jump_check"] = record
+            if record["kept"] == "slam":
+                jumps_used.add(name)
+                apart_mm = record["off_from_fit_m"] * 1000
+                late_warnings.setdefault(name, []).append(
+                    f"camera {name}: the SLAM track after its jump lies {apart_mm:.0f} mm (median) from the "
+                    "PCC fit made without it, less than half the jump: SLAM corrected its own drift there, "
+                    "and its poses after the jump are used"
+                )
+        if redo_from is not None:
+            with contextlib.ExitStack() as alongside:
+                for ci in order[redo_from:]:
+                    process_camera(ci, {}, alongside, used_tracks[spec.cameras[ci].name])
+            res, frames_traj, t_traj, ref_cam, rejected = project_all()
     if params.bridge_lost and params.bridge_kinematic:
         # Kinematics-aware odometry: each bridged camera's frame pairs fitted again on the baselines
         # the PCC fit gives them (softpipe.slam.rotation.refine_on_baselines), then the bridge and
