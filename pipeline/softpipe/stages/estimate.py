@@ -93,7 +93,8 @@ class EstimateParams(BaseModel):
         True,
         description="a camera whose SLAM position jumps between two tracked frames (far beyond what its "
         "motion on either side extrapolates to) and stays off: the frames after the jump are not used "
-        "as SLAM poses (bridged by the rotation odometry where bridge_lost); false: used as tracked",
+        "as SLAM poses (bridged by the rotation odometry where bridge_lost), unless they agree with the "
+        "PCC fit made without them (SLAM correcting its own drift); false: used as tracked",
     )
     use_map_video: bool = Field(
         True,
@@ -1420,10 +1421,14 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             if record["kept"] == "slam":
                 jumps_used.add(name)
                 apart_mm = record["off_from_fit_m"] * 1000
+                said = ", ".join(
+                    f"{j['size_m'] * 1000:.0f} mm after frame {j['after_frame']}"
+                    for j in cam_info[name]["jumps"]
+                )
                 late_warnings.setdefault(name, []).append(
-                    f"camera {name}: the SLAM track after its jump lies {apart_mm:.0f} mm (median) from the "
-                    "PCC fit made without it, less than half the jump: SLAM corrected its own drift there, "
-                    "and its poses after the jump are used"
+                    f"camera {name}: SLAM's pose jumps by {said} while tracking, and the track after it lies "
+                    f"{apart_mm:.0f} mm (median) from the PCC fit made without it, less than half the jump: "
+                    "SLAM corrected its own drift there, and its poses after the jump are used"
                 )
         if redo_from is not None:
             with contextlib.ExitStack() as alongside:
