@@ -859,6 +859,49 @@ def test_poses_the_kinematics_fit_badly_are_tracked_again(
         assert len(calls) == 1
 
 
+def test_a_retry_not_kept_leaves_no_jump_of_its_own(
+    tiny_raw: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """ORB-SLAM3 stand-in: a first run with 1 cm of noise (a cost over the retry threshold), a retry
+    with 4 cm and a 2 m jump from frame 66 on: the first run is kept, and with it its own record of
+    jumps (none), not the retry's frames off."""
+    import softpipe.stages.estimate as E
+    from softpipe.slam.base import CameraTrack
+    from softpipe.stages.ingest import IngestParams, run_ingest
+
+    interim = tmp_path / "interim"
+    run_ingest(tiny_raw / "tiny", IngestParams(), interim)
+    truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
+    T_true = transform_from_pose7(truth[POSE].to_numpy())
+    rng = np.random.default_rng(0)
+    first, retry = T_true.copy(), T_true.copy()
+    first[30:, :3, 3] += rng.normal(0.0, 0.01, (len(T_true) - 30, 3))
+    retry[30:, :3, 3] += rng.normal(0.0, 0.04, (len(T_true) - 30, 3))
+    retry[66:, :3, 3] += [2.0, 0.0, 0.0]
+    runs = [first, retry]
+    calls: list[int] = []
+
+    def fake_backend(backend: str, video: object, intr: object, params: dict, **kw: object) -> CameraTrack:
+        calls.append(1)
+        n = len(T_true)
+        return CameraTrack(
+            "orbslam3",
+            np.arange(n),
+            runs[len(calls) - 1],
+            np.full(n, "ok"),
+            np.full(n, 100),
+            np.zeros(n, int),
+        )
+
+    monkeypatch.setattr(E, "_run_backend", fake_backend)
+    params = E.EstimateParams(backend="orbslam3", bridge_lost=False, kinematic_retry_cost=0.005, lambda_R=0.4)
+    info = E.run_estimate(interim, params, tmp_path / "processed").cameras["tip"]
+    assert len(calls) == 2 and info["kinematic_retry"]["kept"] == "first"
+    assert info["jumps"] == [] and info["frames_off_after_jump"] == 0 and "jump_check" not in info
+    shape = pd.read_parquet(tmp_path / "processed" / "shape.parquet")
+    assert shape["dx"].notna().all()  # every frame fitted on the first run's poses
+
+
 def test_kinematic_retry_features_follow_the_runs_and_the_frame_size() -> None:
     import softpipe.stages.estimate as E
 

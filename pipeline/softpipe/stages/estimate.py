@@ -1344,7 +1344,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         t_retry = time.perf_counter()
         names = [name] + [spec.cameras[cj].name for cj in redo]
         saved_cams = {
-            c: (cam_info[c], slam_rows[c], s0_poses[c], cam_warnings[c], used_tracks[c]) for c in names
+            c: (cam_info[c], slam_rows[c], s0_poses[c], cam_warnings[c], used_tracks[c], jump_off.get(c))
+            for c in names
         }
         saved_timings = dict(timings)
         overrides = _retry_overrides(params, cam_info[name])
@@ -1373,9 +1374,11 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             assert again is not None
             res, frames_traj, t_traj, ref_cam, rejected = again
         else:
-            for c, (info_c, rows_c, s0_c, warn_c, track_c) in saved_cams.items():
+            for c, (info_c, rows_c, s0_c, warn_c, track_c, off_c) in saved_cams.items():
                 cam_info[c], slam_rows[c], s0_poses[c], cam_warnings[c] = info_c, rows_c, s0_c, warn_c
                 used_tracks[c] = track_c
+                if off_c is not None:
+                    jump_off[c] = off_c
             timings.clear()
             timings.update(saved_timings)
         timings[f"kinematic_retry_{name}_s"] = time.perf_counter() - t_retry
