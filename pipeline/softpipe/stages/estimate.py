@@ -1037,7 +1037,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         jumped = np.zeros(len(track), dtype=bool)
         jumps: list[dict[str, Any]] = []
         if params.reject_jumps:
-            jumped, jumps = _pose_jumps(track.T_slam_C, posed, tie)
+            # among the frames SLAM tracked: its RECENTLY_LOST guesses are bridged where bridge_lost
+            jumped, jumps = _pose_jumps(track.T_slam_C, posed & (track.state == "ok"), tie)
             if cam.name in jumps_used:
                 jumped[:] = False
             jump_off[cam.name] = jumped
