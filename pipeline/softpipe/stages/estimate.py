@@ -736,7 +736,8 @@ def _pose_jumps(
 
 
 #: The track after a jump is SLAM's correction of its own drift, and used, when it lies less than
-#: this fraction of the jump (median over its frames) from the PCC fit made without it.
+#: this fraction of the jump (median over its frames) further from the PCC fit made without it than
+#: the tracked frames before the jump lie from the fit made on them (median).
 JUMP_AGREE = 0.5
 
 
@@ -755,8 +756,9 @@ def _check_jumps(
     A jump is also what SLAM does when it corrects a drift (a loop closed, the camera relocalised in
     its map): the track after it is then the right one, and where the PCC fit made without it puts
     the camera. Per camera with frames off, ``cam_info[name]["jump_check"]`` gets the median distance
-    of their SLAM positions from the fitted ones and ``kept``: ``"slam"`` when that is below
-    :data:`JUMP_AGREE` times the smallest jump, else ``"bridged"``. Returns the index in ``order`` of
+    of their SLAM positions from the fitted ones, the same for the tracked frames before the first
+    jump, and ``kept``: ``"slam"`` when the first is below the second plus :data:`JUMP_AGREE` times
+    the smallest jump, else ``"bridged"``. Returns the index in ``order`` of
     the first camera to process again (its frames after the jump used), or None. ``order``: (index in
     the trial's cameras, name) in the order the cameras are processed.
     """
@@ -770,15 +772,23 @@ def _check_jumps(
         j, close = _nearest(t_traj, t_c, period)
         fitted = np.full((len(t_c), 3), np.nan)
         fitted[close] = np.asarray(res.T_S0_C_projected)[j[close], ci, :3, 3]
-        slam = slam_rows[name][["s0_tx", "s0_ty", "s0_tz"]].to_numpy()
-        d = np.linalg.norm(slam - fitted, axis=1)[off]
-        d = d[np.isfinite(d)]
+        rows = slam_rows[name]
+        apart = np.linalg.norm(rows[["s0_tx", "s0_ty", "s0_tz"]].to_numpy() - fitted, axis=1)
+        d = apart[off & np.isfinite(apart)]
         if d.size == 0:
             continue
-        smallest = min(jump["size_m"] for jump in cam_info[name]["jumps"])
+        jumps = cam_info[name]["jumps"]
+        # the fit's own distance from the tracked frames it was made on, before the first jump
+        before = ~off & np.isfinite(apart) & (rows["state"].to_numpy() == "ok")
+        before &= rows["frame"].to_numpy() <= min(jump["after_frame"] for jump in jumps)
+        usual = float(np.median(apart[before])) if before.any() else 0.0
         median = float(np.median(d))
-        agree = median < JUMP_AGREE * smallest
-        cam_info[name]["jump_check"] = {"off_from_fit_m": median, "kept": "slam" if agree else "bridged"}
+        agree = median < usual + JUMP_AGREE * min(jump["size_m"] for jump in jumps)
+        cam_info[name]["jump_check"] = {
+            "off_from_fit_m": median,
+            "before_from_fit_m": usual,
+            "kept": "slam" if agree else "bridged",
+        }
         if agree and first is None:
             first = k
     return first
@@ -1424,15 +1434,16 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             late_info.setdefault(name, {})["jump_check"] = record
             if record["kept"] == "slam":
                 jumps_used.add(name)
-                apart_mm = record["off_from_fit_m"] * 1000
+                apart_mm, before_mm = record["off_from_fit_m"] * 1000, record["before_from_fit_m"] * 1000
                 said = ", ".join(
                     f"{j['size_m'] * 1000:.0f} mm after frame {j['after_frame']}"
                     for j in cam_info[name]["jumps"]
                 )
                 late_warnings.setdefault(name, []).append(
                     f"camera {name}: SLAM's pose jumps by {said} while tracking, and the track after it lies "
-                    f"{apart_mm:.0f} mm (median) from the PCC fit made without it, less than half the jump: "
-                    "SLAM corrected its own drift there, and its poses after the jump are used"
+                    f"{apart_mm:.0f} mm (median) from the PCC fit made without it ({before_mm:.0f} mm before "
+                    "the jump), less than half the jump further: SLAM corrected its own drift there, and its "
+                    "poses after the jump are used"
                 )
         if redo_from is not None:
             with contextlib.ExitStack() as alongside:
