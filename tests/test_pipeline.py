@@ -46,6 +46,24 @@ def _path_length(p: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
 
 
+def _scripted_orbslam3(
+    runs: list[np.ndarray], calls: list[dict[str, object]], info: dict | None = None
+) -> object:
+    """An ORB-SLAM3 stand-in for the estimate stage's ``_run_backend``: call i returns ``runs[i]`` as the
+    camera poses in the SLAM frame (every frame ok, 100 points, map 0, ``info``) and records its
+    backend params in ``calls``."""
+    from softpipe.slam.base import CameraTrack
+
+    def run(backend: str, video: object, intr: object, params: dict, **kw: object) -> CameraTrack:
+        calls.append(dict(params))
+        T = runs[len(calls) - 1]
+        n = len(T)
+        ok, points, maps = np.full(n, "ok"), np.full(n, 100), np.zeros(n, int)
+        return CameraTrack("orbslam3", np.arange(n), T, ok, points, maps, info=dict(info or {}))
+
+    return run
+
+
 def _replayed_truth(tiny_raw: Path, tmp_path: Path, s: float) -> tuple[Path, Path]:
     """Ingest the tiny trial; write its truth camera poses, moved by a similarity of scale ``s``, as
     a TUM file on the camera clock. Returns (interim folder, TUM file)."""
@@ -158,7 +176,6 @@ def test_a_map_scaled_far_from_the_scene_depth_is_tracked_again(
     from scipy.spatial.transform import Rotation
 
     import softpipe.stages.estimate as E
-    from softpipe.slam.base import CameraTrack
     from softpipe.stages.ingest import IngestParams, run_ingest
 
     interim = tmp_path / "interim"
@@ -175,22 +192,9 @@ def test_a_map_scaled_far_from_the_scene_depth_is_tracked_again(
 
     runs = [in_map(1.0), in_map(retry_scale or 1.0)]
     calls: list[dict[str, object]] = []
-
-    def fake_backend(backend: str, video: object, intr: object, params: dict, **kw: object) -> CameraTrack:
-        calls.append(dict(params))
-        n = len(T_true)
-        info = {"wide_start": {"scene_depth_m": 0.14}}
-        return CameraTrack(
-            "orbslam3",
-            np.arange(n),
-            runs[len(calls) - 1],
-            np.full(n, "ok"),
-            np.full(n, 100),
-            np.zeros(n, int),
-            info=info,
-        )
-
-    monkeypatch.setattr(E, "_run_backend", fake_backend)
+    monkeypatch.setattr(
+        E, "_run_backend", _scripted_orbslam3(runs, calls, {"wide_start": {"scene_depth_m": 0.14}})
+    )
     params = E.EstimateParams(backend="orbslam3", bridge_lost=False, scale_retry=retry_scale is not None)
     res = E.run_estimate(interim, params, tmp_path / "processed")
     info = res.cameras["tip"]
@@ -810,7 +814,6 @@ def test_poses_the_kinematics_fit_badly_are_tracked_again(
     """ORB-SLAM3 stand-in: a first run with 2 cm of noise on every camera position (no PCC shape
     fits it), then the true poses (or 4 cm of noise): the run the PCC model fits better is kept."""
     import softpipe.stages.estimate as E
-    from softpipe.slam.base import CameraTrack
     from softpipe.stages.ingest import IngestParams, run_ingest
 
     interim = tmp_path / "interim"
@@ -826,14 +829,7 @@ def test_poses_the_kinematics_fit_badly_are_tracked_again(
 
     runs = [noisy(0.02), T_true if retry_fits_better else noisy(0.04)]
     calls: list[dict[str, object]] = []
-
-    def fake_backend(backend: str, video: object, intr: object, params: dict, **kw: object) -> CameraTrack:
-        calls.append(dict(params))
-        n = len(T_true)
-        T, ok = runs[len(calls) - 1], np.full(n, "ok")
-        return CameraTrack("orbslam3", np.arange(n), T, ok, np.full(n, 100), np.zeros(n, int), info={})
-
-    monkeypatch.setattr(E, "_run_backend", fake_backend)
+    monkeypatch.setattr(E, "_run_backend", _scripted_orbslam3(runs, calls))
     # lambda_R 0.4: the projection's cost is then the retry's test cost (f_t + 0.4 f_R) as well
     params = E.EstimateParams(backend="orbslam3", bridge_lost=False, kinematic_retry_cost=0.01, lambda_R=0.4)
     result = E.run_estimate(interim, params, tmp_path / "processed")
@@ -866,7 +862,6 @@ def test_a_retry_not_kept_leaves_no_jump_of_its_own(
     with 4 cm and a 2 m jump from frame 66 on: the first run is kept, and with it its own record of
     jumps (none), not the retry's frames off."""
     import softpipe.stages.estimate as E
-    from softpipe.slam.base import CameraTrack
     from softpipe.stages.ingest import IngestParams, run_ingest
 
     interim = tmp_path / "interim"
@@ -878,22 +873,8 @@ def test_a_retry_not_kept_leaves_no_jump_of_its_own(
     first[30:, :3, 3] += rng.normal(0.0, 0.01, (len(T_true) - 30, 3))
     retry[30:, :3, 3] += rng.normal(0.0, 0.04, (len(T_true) - 30, 3))
     retry[66:, :3, 3] += [2.0, 0.0, 0.0]
-    runs = [first, retry]
-    calls: list[int] = []
-
-    def fake_backend(backend: str, video: object, intr: object, params: dict, **kw: object) -> CameraTrack:
-        calls.append(1)
-        n = len(T_true)
-        return CameraTrack(
-            "orbslam3",
-            np.arange(n),
-            runs[len(calls) - 1],
-            np.full(n, "ok"),
-            np.full(n, 100),
-            np.zeros(n, int),
-        )
-
-    monkeypatch.setattr(E, "_run_backend", fake_backend)
+    calls: list[dict[str, object]] = []
+    monkeypatch.setattr(E, "_run_backend", _scripted_orbslam3([first, retry], calls))
     params = E.EstimateParams(backend="orbslam3", bridge_lost=False, kinematic_retry_cost=0.005, lambda_R=0.4)
     info = E.run_estimate(interim, params, tmp_path / "processed").cameras["tip"]
     assert len(calls) == 2 and info["kinematic_retry"]["kept"] == "first"
