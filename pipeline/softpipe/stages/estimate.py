@@ -1623,6 +1623,16 @@ class _CameraDoc(BaseModel):
         description="trajectory frames where the fit of the camera's segment was kept within "
         "estimate.max_bend_deg: a loop beyond it fitted the measured pose better",
     )
+    jumps: list[dict[str, Any]] = Field(
+        default_factory=list,
+        description="jumps of the SLAM position between two tracked frames (estimate.reject_jumps): "
+        "after_frame, before_frame, size_m, steps (the jump in median steps of the track)",
+    )
+    frames_off_after_jump: int = Field(
+        0,
+        description="frames not used as SLAM poses because a jump before them did not return (bridged "
+        "where estimate.bridge_lost); 0 where jump_check kept the track after the jump",
+    )
 
 
 class _EstimateDoc(BaseModel):
