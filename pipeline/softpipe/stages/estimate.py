@@ -749,21 +749,23 @@ def _check_jumps(
     s0_poses: dict[str, tuple[Any, Any, FloatArray]],
     res: Any,
     t_traj: NDArray[np.int64],
-) -> int | None:
+) -> tuple[int | None, dict[str, dict[str, Any]]]:
     """Which side of each camera's jumps was off, from the projection made with the frames after them
     bridged (:func:`_pose_jumps` takes the track from the tie frame as the reference).
 
     A jump is also what SLAM does when it corrects a drift (a loop closed, the camera relocalised in
     its map): the track after it is then the right one, and where the PCC fit made without it puts
-    the camera. Per camera with frames off, ``cam_info[name]["jump_check"]`` gets the median distance
-    of their SLAM positions from the fitted ones, the same for the tracked frames before the first
-    jump, and ``kept``: ``"slam"`` when the first is below the second plus :data:`JUMP_AGREE` times
-    the smallest jump, else ``"bridged"``. Returns the index in ``order`` of
-    the first camera to process again (its frames after the jump used), or None. ``order``: (index in
+    the camera. Per camera with frames off, a record (estimate.json's ``jump_check``) of the median
+    distance of their SLAM positions from the fitted ones (``off_from_fit_m``), the same for the
+    tracked frames before the first jump (``before_from_fit_m``), and ``kept``: ``"slam"`` when the
+    first is below the second plus :data:`JUMP_AGREE` times the smallest jump, else ``"bridged"``.
+    Returns the index in ``order`` of the first camera to process again (its frames after the jump
+    used), or None, and the records by camera name. ``order``: (index in
     the trial's cameras, name) in the order the cameras are processed.
     """
     period = float(np.median(np.diff(t_traj))) if len(t_traj) > 1 else 1e9
     first: int | None = None
+    records: dict[str, dict[str, Any]] = {}
     for k, (ci, name) in enumerate(order):
         off = jump_off.get(name)
         if off is None or not off.any():
@@ -784,14 +786,19 @@ def _check_jumps(
         usual = float(np.median(apart[before])) if before.any() else 0.0
         median = float(np.median(d))
         agree = median < usual + JUMP_AGREE * min(jump["size_m"] for jump in jumps)
-        cam_info[name]["jump_check"] = {
+        records[name] = {
             "off_from_fit_m": median,
             "before_from_fit_m": usual,
             "kept": "slam" if agree else "bridged",
         }
         if agree and first is None:
             first = k
-    return first
+    return first, records
+
+
+def _jumps_said(jumps: list[dict[str, Any]]) -> str:
+    """A warning's list of jumps: "52 mm after frame 79, ..."."""
+    return ", ".join(f"{j['size_m'] * 1000:.0f} mm after frame {j['after_frame']}" for j in jumps)
 
 
 def _shown(frames: Any, most: int = 8) -> str:
@@ -1197,8 +1204,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             jump["size_m"] = jump.pop("size") * float(scale)
         if jumped.any():
             cam_w.append(
-                f"camera {cam.name}: SLAM's pose jumps by "
-                + ", ".join(f"{j['size_m'] * 1000:.0f} mm after frame {j['after_frame']}" for j in jumps)
+                f"camera {cam.name}: SLAM's pose jumps by {_jumps_said(jumps)}"
                 + f" while tracking ({jumps[0]['steps']:g} times its usual step"
                 + (" or more" if len(jumps) > 1 else "")
                 + f"); {int(jumped.sum())} frame(s) at and after it taken as lost "
@@ -1418,7 +1424,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             f"kept the {'retry' if keep else 'first run'}"
         )
     if params.reject_jumps and any(off.any() for off in jump_off.values()):
-        redo_from = _check_jumps(
+        redo_from, checked = _check_jumps(
             [(ci, spec.cameras[ci].name) for ci in order],
             jump_off,
             cam_info,
@@ -1427,18 +1433,12 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             res,
             t_traj,
         )
-        for name in jump_off:
-            record = cam_info[name].pop("jump_check", None)
-            if record is None:
-                continue
+        for name, record in checked.items():
             late_info.setdefault(name, {})["jump_check"] = record
             if record["kept"] == "slam":
                 jumps_used.add(name)
                 apart_mm, before_mm = record["off_from_fit_m"] * 1000, record["before_from_fit_m"] * 1000
-                said = ", ".join(
-                    f"{j['size_m'] * 1000:.0f} mm after frame {j['after_frame']}"
-                    for j in cam_info[name]["jumps"]
-                )
+                said = _jumps_said(cam_info[name]["jumps"])
                 late_warnings.setdefault(name, []).append(
                     f"camera {name}: SLAM's pose jumps by {said} while tracking, and the track after it lies "
                     f"{apart_mm:.0f} mm (median) from the PCC fit made without it ({before_mm:.0f} mm before "
