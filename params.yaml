@@ -11,6 +11,7 @@ estimate:
   bridge_kinematic: true  # refit each bridged frame pair's rotation on the translation direction the PCC fit gives it
   bridge_fuse: true       # bridged frames weighed against every SLAM anchor through the odometry (a rotation pose graph)
   reject_jumps: true      # a SLAM pose that jumps while tracking and stays off: the frames from the jump on are bridged
+  fit_jump_steps: 20      # a jump is also a shift of the SLAM positions off the PCC fit by this many of its usual frame-to-frame changes (0: off)
   use_map_video: true     # orbslam3: feed a camera's map_video (trial.yaml) before the trial
 evaluate:
   rpe_delta_frames: 1     # RPE step

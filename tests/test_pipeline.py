@@ -465,6 +465,89 @@ def test_a_pose_jump_that_stays_is_bridged(tiny_raw: Path, tmp_path: Path, rejec
     assert any(said in w and f"{len(off)} frame(s) at and after it taken as lost" in w for w in res.warnings)
 
 
+def test_fit_jumps_are_told_from_drift_spikes_and_numerical_noise() -> None:
+    """A residual from the PCC fit with 1 mm of noise (steps of 2 mm): a shift of 6 cm that stays, and one
+    that returns 40 frames later, are found; a steady drift of the same 6 cm over 60 frames, one- and
+    two-frame spikes of it and a 1e-8 m shift of a residual at numerical zero are not."""
+    from softpipe.stages.estimate import FIT_JUMP_SKIP, FIT_JUMP_STEPS, EstimateParams, _fit_jumps
+
+    assert EstimateParams().fit_jump_steps == FIT_JUMP_STEPS  # the stage's default is the documented one
+    rng = np.random.default_rng(1)
+    n = 240
+    noise = rng.normal(0.0, 0.001, (n, 3))  # steps of about 2 mm (median)
+    used = np.ones(n, dtype=bool)
+
+    def found(r: np.ndarray) -> tuple[list[int], list[int]]:
+        off, jumps = _fit_jumps(r, used, 5, FIT_JUMP_STEPS)
+        return [j["after_frame"] for j in jumps], list(np.flatnonzero(off))
+
+    stays = noise.copy()
+    stays[120:] += [0.0, 0.036, -0.048]
+    assert found(stays) == ([119], list(range(120 - FIT_JUMP_SKIP, n)))
+    (jump,) = _fit_jumps(stays, used, 5, FIT_JUMP_STEPS)[1]
+    assert jump["size"] == pytest.approx(0.06, rel=0.1)
+    back = noise.copy()
+    back[120:160] += [0.0, 0.036, -0.048]
+    assert found(back) == ([119, 159], list(range(120 - FIT_JUMP_SKIP, 160 + FIT_JUMP_SKIP)))
+    drift = noise.copy()
+    drift[:, 1] += 0.06 * np.clip((np.arange(n) - 100) / 60.0, 0.0, 1.0)
+    assert found(drift) == ([], [])
+    for frames in ([120], [120, 121]):
+        spike = noise.copy()
+        spike[frames] += [0.0, 0.036, -0.048]
+        assert found(spike) == ([], [])
+    exact = np.zeros((n, 3))
+    exact[120:, 0] = 1e-8
+    assert found(exact) == ([], [])
+
+
+@pytest.mark.parametrize("steps", [20.0, 0.0])
+def test_a_jump_hidden_by_the_motion_is_seen_in_the_fit(tiny_raw: Path, tmp_path: Path, steps: float) -> None:
+    """Truth poses with 0.1 mm of noise, moved by 10 mm and 3 degrees from frame 66 on: about 8 of the
+    camera's steps, too few for the track's own jump test, but far off the PCC fit. Found there
+    (fit_jump_steps) and bridged, the bending after it follows the truth; with fit_jump_steps 0 it
+    is used as tracked."""
+    from scipy.spatial.transform import Rotation
+
+    from softpipe.sources.trajectory import Trajectory, write_tum
+    from softpipe.stages.estimate import FIT_JUMP_SKIP, EstimateParams, run_estimate
+    from softpipe.stages.ingest import IngestParams, run_ingest
+
+    interim = tmp_path / "interim"
+    run_ingest(tiny_raw / "tiny", IngestParams(), interim)
+    frames = pd.read_parquet(interim / "frames.parquet").sort_values("frame")
+    truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
+    T = transform_from_pose7(truth[POSE].to_numpy())
+    T[:, :3, 3] += np.random.default_rng(2).normal(0.0, 0.0001, (len(T), 3))
+    after = truth["frame"].to_numpy() >= 66
+    shift = np.eye(4)
+    shift[:3, :3] = Rotation.from_rotvec(np.radians(3.0) * np.array([0.6, 0.8, 0.0])).as_matrix()
+    shift[:3, 3] = [0.006, -0.008, 0.0]
+    T[after] = shift @ T[after]
+    tum = tmp_path / "tip.tum"
+    write_tum(tum, Trajectory(frames["t_camera_ns"].to_numpy()[truth["frame"].to_numpy()], T))
+    processed = tmp_path / "processed"
+    params = EstimateParams(backend="replay", replay={"tip": str(tum)}, fit_jump_steps=steps)
+    res = run_estimate(interim, params, processed)
+    info = res.cameras["tip"]
+    shape = pd.read_parquet(processed / "shape.parquet").set_index("frame")
+    q = pd.read_parquet(tiny_raw / "tiny" / "truth" / "q.parquet").set_index("frame").loc[shape.index]
+    bend = np.hypot(shape["dx"] - q["dx"], shape["dy"] - q["dy"])
+    late = shape.index >= 66 + FIT_JUMP_SKIP
+    if not steps:
+        assert info["jumps"] == [] and info["frames_off_after_jump"] == 0  # the track's test misses it
+        assert bend[late].mean() > 1e-3
+        return
+    (jump,) = info["jumps"]
+    assert (jump["after_frame"], jump["before_frame"], jump["seen_in"]) == (65, 66, "fit")
+    assert jump["size_m"] == pytest.approx(0.01, rel=0.4) and jump["steps"] > 20.0
+    slam = pd.read_parquet(processed / "slam.parquet").set_index("frame")
+    assert list(slam.index[slam["bridged"]]) == list(range(66 - FIT_JUMP_SKIP, int(slam.index.max()) + 1))
+    assert info["jump_check"]["kept"] == "bridged"
+    assert bend[late].max() < 1e-3
+    assert any("a jump its own motion hides" in w and "taken as lost" in w for w in res.warnings)
+
+
 def test_a_jump_that_corrects_a_drift_keeps_the_track_after_it(tiny_raw: Path, tmp_path: Path) -> None:
     """Truth poses drifting away to 6 cm over frames 36-65, then back on the truth from frame 66 (SLAM
     closing a loop): the jump is found, the track after it agrees with the PCC fit made without it,

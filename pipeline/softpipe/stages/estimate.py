@@ -96,6 +96,13 @@ class EstimateParams(BaseModel):
         "as SLAM poses (bridged by the rotation odometry where bridge_lost), unless they agree with the "
         "PCC fit made without them (SLAM correcting its own drift); false: used as tracked",
     )
+    fit_jump_steps: float = Field(
+        20.0,
+        ge=0,
+        description="with reject_jumps, a jump is also where a camera's tracked SLAM positions move away "
+        "from the PCC fit by more than this many times the usual frame-to-frame change of their distance "
+        "from it (a jump the camera's own fast motion hides); 0: only jumps seen in the track itself",
+    )
     use_map_video: bool = Field(
         True,
         description="orbslam3: feed a camera's map_video (trial.yaml) before its trial video, so that the "
@@ -679,19 +686,16 @@ def _pose_jumps(
     "size", "steps"}`` (``size`` in SLAM units, ``steps`` in the median steps the threshold counts).
     """
     n = len(posed)
-    off = np.zeros(n, dtype=bool)
     idx = np.flatnonzero(posed[t0:]) + t0
     w, s = JUMP_WINDOW, JUMP_SKIP
     if idx.size < 2 * (w + s) + 2:
-        return off, []
+        return np.zeros(n, dtype=bool), []
     p = T[idx, :3, 3]
     f = idx.astype(float)
     step = np.linalg.norm(np.diff(p, axis=0), axis=1) / np.diff(f)
     typical = float(np.median(step))
     gaps: list[tuple[int, FloatArray, float, float]] = []  # boundary after idx[j], offset, ratio, floor
-    for j in range(s + w - 1, idx.size - s - w):
-        if f[j + s + w] - f[j - s - w + 1] != 2 * (s + w) - 1:
-            continue  # only over consecutive frames: a line extrapolated across a gap drifts off
+    for j in _boundaries(f, w, s):
         left = slice(j - s - w + 1, j - s + 1)
         right = slice(j + s + 1, j + s + w + 1)
         at = 0.5 * (f[j] + f[j + 1])
@@ -699,10 +703,32 @@ def _pose_jumps(
         near = (np.median(step[j - s - w + 1 : j - s]), np.median(step[j + s + 1 : j + s + w]))
         floor = max(typical, float(near[0]), float(near[1]), 1e-12)
         gaps.append((j, jump, float(np.linalg.norm(jump)) / floor, floor))
+    return _marked_jumps(n, idx, step, gaps, JUMP_STEPS, s)
+
+
+def _boundaries(f: FloatArray, w: int, s: int) -> list[int]:
+    """Indices ``j`` of the boundaries between frames ``f[j]`` and ``f[j + 1]`` with ``w + s``
+    consecutive frames on either side (a line or level taken across a gap drifts off)."""
+    return [j for j in range(s + w - 1, f.size - s - w) if f[j + s + w] - f[j - s - w + 1] == 2 * (s + w) - 1]
+
+
+def _marked_jumps(
+    n: int,
+    idx: NDArray[np.int64],
+    step: FloatArray,
+    gaps: list[tuple[int, FloatArray, float, float]],
+    threshold: float,
+    s: int,
+) -> tuple[NDArray[np.bool_], list[dict[str, Any]]]:
+    """The frames off and the jumps of :func:`_pose_jumps` and :func:`_fit_jumps`, from their
+    boundaries ``gaps`` (index in ``idx``, offset across it, offset over its floor, floor): one jump
+    per run of boundaries above ``threshold`` (a jump lifts the boundaries near it too), placed at the
+    run's largest ``step``; a stretch whose summed offset is above ``threshold`` times its floor is
+    off, and the ``s`` frames at each side of every jump."""
+    off = np.zeros(n, dtype=bool)
     ratios = np.array([g[2] for g in gaps])
     jumps: list[dict[str, Any]] = []
-    # one jump per run of boundaries above the threshold (a jump lifts the boundaries near it too)
-    above = ratios > JUMP_STEPS
+    above = ratios > threshold
     k = 0
     offset = np.zeros(3)
     marks: list[tuple[int, FloatArray, float]] = []
@@ -713,7 +739,6 @@ def _pose_jumps(
         end = k
         while end + 1 < len(gaps) and above[end + 1] and gaps[end + 1][0] == gaps[end][0] + 1:
             end += 1
-        # the jump itself: the largest step among them
         best = k + int(np.argmax([step[gaps[i][0]] for i in range(k, end + 1)]))
         j, jump, ratio, floor = gaps[best]
         offset = offset + jump
@@ -730,9 +755,54 @@ def _pose_jumps(
     for m, (j, total, floor) in enumerate(marks):
         stop = marks[m + 1][0] - s + 1 if m + 1 < len(marks) else idx.size
         off[idx[j - s + 1 : j + s + 1]] = True
-        if np.linalg.norm(total) > JUMP_STEPS * floor:
+        if np.linalg.norm(total) > threshold * floor:
             off[idx[j + 1 : max(stop, j + 1)]] = True
     return off, jumps
+
+
+#: A jump the camera's own motion hides (a long robot's tip moving several centimetres a frame):
+#: the residual of its tracked SLAM positions from the PCC fit (SLAM position minus fitted position)
+#: follows SLAM's error, not the robot's motion, and moves by a few millimetres a frame where SLAM
+#: drifts. Between two consecutive tracked frames, the residual's median over the FIT_JUMP_WINDOW
+#: frames on each side (the FIT_JUMP_SKIP frames next to the boundary left out: the frames around a
+#: re-placement scatter) moving by more than FIT_JUMP_STEPS times the residual's median step over
+#: the trial is a jump. A steady drift moves the medians by about (FIT_JUMP_WINDOW + 2 *
+#: FIT_JUMP_SKIP) steps. In the saved fits of 203 cameras (three paper-sim studies, multi-segment,
+#: lab; docs/results.md, "Jumps the motion hides") the four cameras above 20 (21-34) had jumped in
+#: their tracks; the largest ratio of the others was 15.7.
+FIT_JUMP_WINDOW = 6
+FIT_JUMP_SKIP = 3
+FIT_JUMP_STEPS = 20.0
+#: The residual's median step counts as at least this [m]: a fit that matches SLAM to numerical
+#: precision (a replayed exact track) has no jumps. Far below the median steps measured on ORB-SLAM3
+#: tracks (0.7 mm on the lab trials, 2-4 mm on paper-sim).
+FIT_JUMP_MIN_STEP_M = 1e-4
+
+
+def _fit_jumps(
+    residual: FloatArray, used: NDArray[np.bool_], t0: int, threshold: float = FIT_JUMP_STEPS
+) -> tuple[NDArray[np.bool_], list[dict[str, Any]]]:
+    """Frames of one camera (from ``t0`` on) whose SLAM positions a jump moved off the PCC fit.
+
+    ``residual`` (N, 3): SLAM position minus fitted position [m]; ``used`` (N,): the tracked frames
+    whose residual counts. Returns ``(off, jumps)`` as :func:`_pose_jumps` does, ``size`` in metres
+    and ``steps`` in median residual steps.
+    """
+    n = len(used)
+    idx = np.flatnonzero(used[t0:]) + t0
+    w, s = FIT_JUMP_WINDOW, FIT_JUMP_SKIP
+    if idx.size < 2 * (w + s) + 2 or threshold <= 0:
+        return np.zeros(n, dtype=bool), []
+    r = residual[idx]
+    f = idx.astype(float)
+    step = np.linalg.norm(np.diff(r, axis=0), axis=1) / np.diff(f)
+    floor = max(float(np.median(step)), FIT_JUMP_MIN_STEP_M)
+    gaps: list[tuple[int, FloatArray, float, float]] = []
+    for j in _boundaries(f, w, s):
+        after, before = r[j + s + 1 : j + s + w + 1], r[j - s - w + 1 : j - s + 1]
+        shift = np.median(after, axis=0) - np.median(before, axis=0)
+        gaps.append((j, shift, float(np.linalg.norm(shift)) / floor, floor))
+    return _marked_jumps(n, idx, step, gaps, threshold, s)
 
 
 #: The track after a jump is SLAM's correction of its own drift, and used, when it lies less than
@@ -794,6 +864,19 @@ def _check_jumps(
         if agree and first is None:
             first = k
     return first, records
+
+
+def _jump_steps_said(jumps: list[dict[str, Any]]) -> list[str]:
+    """What made each kind of jump in ``jumps`` one, for a warning: "34 times ..."."""
+    out = []
+    for kind, what in (
+        ("track", "its usual step"),
+        ("fit", "the usual change of its distance from the PCC fit, a jump its own motion hides"),
+    ):
+        steps = [j["steps"] for j in jumps if j.get("seen_in", "track") == kind]
+        if steps:
+            out.append(f"{min(steps):g} times {what}" + (" or more" if len(steps) > 1 else ""))
+    return out
 
 
 def _jumps_said(jumps: list[dict[str, Any]]) -> str:
@@ -946,6 +1029,9 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     late_info: dict[str, dict[str, Any]] = {}
     jump_off: dict[str, NDArray[np.bool_]] = {}  # per camera, the frames a jump took off (reject_jumps)
     jumps_used: set[str] = set()  # cameras whose track after a jump agreed with the kinematics
+    # per camera, the frames and jumps found on the projection of its track (fit_jump_steps)
+    fit_off: dict[str, NDArray[np.bool_]] = {}
+    fit_found: dict[str, list[dict[str, Any]]] = {}
     slam_rows: dict[str, pd.DataFrame] = {}
     used_tracks: dict[str, Any] = {}  # the SLAM track each camera's current poses come from
     bridge_focal: dict[str, float] = {}  # focal length [px] of the frames the odometry measured
@@ -1056,6 +1142,12 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         if params.reject_jumps:
             # among the frames SLAM tracked: its RECENTLY_LOST guesses are bridged where bridge_lost
             jumped, jumps = _pose_jumps(track.T_slam_C, posed & (track.state == "ok"), tie)
+            for jump in jumps:
+                jump["seen_in"] = "track"
+            seen_in_fit = fit_off.get(cam.name)
+            if seen_in_fit is not None:  # found on the projection of this track (_fit_jumps)
+                jumped = jumped | seen_in_fit
+                jumps = sorted(jumps + [dict(j) for j in fit_found[cam.name]], key=lambda j: j["after_frame"])
             if cam.name in jumps_used:
                 jumped[:] = False
             jump_off[cam.name] = jumped
@@ -1201,12 +1293,12 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         T_meas = T_S0.copy()
         T_meas[jumped] = np.nan
         for jump in jumps:
-            jump["size_m"] = jump.pop("size") * float(scale)
+            if "size" in jump:  # in SLAM units (found in the track); a fit's jumps are in metres
+                jump["size_m"] = jump.pop("size") * float(scale)
         if jumped.any():
             cam_w.append(
-                f"camera {cam.name}: SLAM's pose jumps by {_jumps_said(jumps)}"
-                + f" while tracking ({jumps[0]['steps']:g} times its usual step"
-                + (" or more" if len(jumps) > 1 else "")
+                f"camera {cam.name}: SLAM's pose jumps by {_jumps_said(jumps)} while tracking ("
+                + "; ".join(_jump_steps_said(jumps))
                 + f"); {int(jumped.sum())} frame(s) at and after it taken as lost "
                 + ("(bridged by the rotation odometry)" if params.bridge_lost else "(not fitted)")
             )
@@ -1423,6 +1515,34 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             f"camera {name}: {'; '.join(why)}; tracked again with {overrides['n_features']} features: "
             f"kept the {'retry' if keep else 'first run'}"
         )
+    if params.reject_jumps and params.fit_jump_steps > 0:
+        # Jumps the track's own motion hides, in the residual of its tracked positions from the fit;
+        # the cameras from the first with one are processed again with its frames after it off.
+        redo_from = None
+        period = float(np.median(np.diff(t_traj))) if len(t_traj) > 1 else 1e9
+        for k, ci in enumerate(order):
+            name = spec.cameras[ci].name
+            rows = slam_rows[name]
+            _, t_c, _ = s0_poses[name]
+            j, close = _nearest(t_traj, t_c, period)
+            fitted = np.full((len(t_c), 3), np.nan)
+            fitted[close] = np.asarray(res.T_S0_C_projected)[j[close], ci, :3, 3]
+            residual = rows[["s0_tx", "s0_ty", "s0_tz"]].to_numpy() - fitted
+            used = (rows["state"].to_numpy() == "ok") & ~rows["bridged"].to_numpy() & ~jump_off[name]
+            used &= np.all(np.isfinite(residual), axis=1)
+            moved, found = _fit_jumps(residual, used, cam_info[name]["tie_frame"], params.fit_jump_steps)
+            if not found or not (moved & ~jump_off[name]).any():
+                continue
+            for jump in found:
+                jump["size_m"] = jump.pop("size")
+                jump["seen_in"] = "fit"
+            fit_off[name], fit_found[name] = moved, found
+            redo_from = k if redo_from is None else redo_from
+        if redo_from is not None:
+            with contextlib.ExitStack() as alongside:
+                for ci in order[redo_from:]:
+                    process_camera(ci, {}, alongside, used_tracks[spec.cameras[ci].name])
+            res, frames_traj, t_traj, ref_cam, rejected = project_all()
     if params.reject_jumps and any(off.any() for off in jump_off.values()):
         redo_from, checked = _check_jumps(
             [(ci, spec.cameras[ci].name) for ci in order],
@@ -1626,7 +1746,8 @@ class _CameraDoc(BaseModel):
     jumps: list[dict[str, Any]] = Field(
         default_factory=list,
         description="jumps of the SLAM position between two tracked frames (estimate.reject_jumps): "
-        "after_frame, before_frame, size_m, steps (the jump in median steps of the track)",
+        "after_frame, before_frame, size_m, seen_in (track: in the track itself, steps its median steps; "
+        "fit: in the distance of its positions from the PCC fit, steps the median change of that)",
     )
     frames_off_after_jump: int = Field(
         0,
