@@ -833,17 +833,13 @@ def _check_jumps(
     used), or None, and the records by camera name. ``order``: (index in
     the trial's cameras, name) in the order the cameras are processed.
     """
-    period = float(np.median(np.diff(t_traj))) if len(t_traj) > 1 else 1e9
     first: int | None = None
     records: dict[str, dict[str, Any]] = {}
     for k, (ci, name) in enumerate(order):
         off = jump_off.get(name)
         if off is None or not off.any():
             continue
-        _, t_c, _ = s0_poses[name]
-        j, close = _nearest(t_traj, t_c, period)
-        fitted = np.full((len(t_c), 3), np.nan)
-        fitted[close] = np.asarray(res.T_S0_C_projected)[j[close], ci, :3, 3]
+        fitted = _fitted_poses(res, ci, s0_poses[name][1], t_traj)[:, :3, 3]
         rows = slam_rows[name]
         apart = np.linalg.norm(rows[["s0_tx", "s0_ty", "s0_tz"]].to_numpy() - fitted, axis=1)
         d = apart[off & np.isfinite(apart)]
@@ -864,6 +860,17 @@ def _check_jumps(
         if agree and first is None:
             first = k
     return first, records
+
+
+def _fitted_poses(res: Any, ci: int, t_c: NDArray[np.int64], t_traj: NDArray[np.int64]) -> FloatArray:
+    """(N, 4, 4): camera ``ci``'s poses in the projection ``res`` (over the trajectory frames at
+    times ``t_traj``) at its own frames' times ``t_c``: the nearest trajectory frame within half a
+    frame period, NaN where none."""
+    period = float(np.median(np.diff(t_traj))) if len(t_traj) > 1 else 1e9
+    j, close = _nearest(t_traj, t_c, period)
+    fitted = np.full((len(t_c), 4, 4), np.nan)
+    fitted[close] = np.asarray(res.T_S0_C_projected)[j[close], ci]
+    return fitted
 
 
 def _jump_steps_said(jumps: list[dict[str, Any]]) -> list[str]:
@@ -1519,14 +1526,10 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         # Jumps the track's own motion hides, in the residual of its tracked positions from the fit;
         # the cameras from the first with one are processed again with its frames after it off.
         redo_from = None
-        period = float(np.median(np.diff(t_traj))) if len(t_traj) > 1 else 1e9
         for k, ci in enumerate(order):
             name = spec.cameras[ci].name
             rows = slam_rows[name]
-            _, t_c, _ = s0_poses[name]
-            j, close = _nearest(t_traj, t_c, period)
-            fitted = np.full((len(t_c), 3), np.nan)
-            fitted[close] = np.asarray(res.T_S0_C_projected)[j[close], ci, :3, 3]
+            fitted = _fitted_poses(res, ci, s0_poses[name][1], t_traj)[:, :3, 3]
             residual = rows[["s0_tx", "s0_ty", "s0_tz"]].to_numpy() - fitted
             used = (rows["state"].to_numpy() == "ok") & ~rows["bridged"].to_numpy() & ~jump_off[name]
             used &= np.all(np.isfinite(residual), axis=1)
@@ -1581,16 +1584,12 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
 
         t_kin = time.perf_counter()
         first: int | None = None
-        period = float(np.median(np.diff(t_traj))) if len(t_traj) > 1 else 1e9
         for k, ci in enumerate(order):
             name = spec.cameras[ci].name
             if name not in odometry_cache or not slam_rows[name]["bridged"].any():
                 continue
             relative, vo_info, pair_bearings = odometry_cache[name]
-            _, t_c, _ = s0_poses[name]
-            j, close = _nearest(t_traj, t_c, period)
-            T_c = np.full((len(t_c), 4, 4), np.nan)
-            T_c[close] = np.asarray(res.T_S0_C_projected)[j[close], ci]
+            T_c = _fitted_poses(res, ci, s0_poses[name][1], t_traj)
             refined_rel, refined = refine_on_baselines(
                 relative, pair_bearings, _pair_baselines(T_c), bridge_focal[name]
             )
