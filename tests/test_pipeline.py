@@ -15,6 +15,7 @@ from softpipe.errors import SlamError
 from softpipe.geometry import transform_from_pose7
 from softpipe.sources.tables import write_json
 from softpipe.stages.batch import run_stage_batch
+from softpipe.stages.estimate import EstimateResult
 
 POSE = ["tx", "ty", "tz", "qw", "qx", "qy", "qz"]
 
@@ -414,15 +415,17 @@ def test_pose_jumps_are_told_from_spikes_fast_motion_and_gaps() -> None:
     assert found(shifted, gap) == ([], [])
 
 
-@pytest.mark.parametrize("reject", [True, False])
-def test_a_pose_jump_that_stays_is_bridged(tiny_raw: Path, tmp_path: Path, reject: bool) -> None:
-    """Truth poses moved by 5 cm and 5 degrees from frame 66 on (ORB-SLAM3 re-placing a camera it
-    keeps tracking): the frames from just before the jump on are bridged by the rotation odometry
-    and the bending there follows the truth; used as tracked, the bending is off by the 5 degrees."""
+def _jumped_truth(
+    tiny_raw: Path, tmp_path: Path, angle_deg: float, shift_m: list[float], noise_m: float, **params: object
+) -> tuple[EstimateResult, Path, pd.Series]:
+    """Estimate the tiny trial from its truth camera poses (``noise_m`` of noise on the positions)
+    moved by a rigid ``angle_deg`` / ``shift_m`` from frame 66 on (ORB-SLAM3 re-placing a camera it
+    keeps tracking), replayed with estimate ``params``. Returns (the stage's result, the processed
+    folder, the bending error per projected frame, indexed by frame)."""
     from scipy.spatial.transform import Rotation
 
     from softpipe.sources.trajectory import Trajectory, write_tum
-    from softpipe.stages.estimate import JUMP_SKIP, EstimateParams, run_estimate
+    from softpipe.stages.estimate import EstimateParams, run_estimate
     from softpipe.stages.ingest import IngestParams, run_ingest
 
     interim = tmp_path / "interim"
@@ -430,21 +433,34 @@ def test_a_pose_jump_that_stays_is_bridged(tiny_raw: Path, tmp_path: Path, rejec
     frames = pd.read_parquet(interim / "frames.parquet").sort_values("frame")
     truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
     T = transform_from_pose7(truth[POSE].to_numpy())
+    if noise_m:
+        T[:, :3, 3] += np.random.default_rng(2).normal(0.0, noise_m, (len(T), 3))
     after = truth["frame"].to_numpy() >= 66
     shift = np.eye(4)
-    shift[:3, :3] = Rotation.from_rotvec(np.radians(5.0) * np.array([0.6, 0.8, 0.0])).as_matrix()
-    shift[:3, 3] = [0.03, -0.04, 0.0]
+    shift[:3, :3] = Rotation.from_rotvec(np.radians(angle_deg) * np.array([0.6, 0.8, 0.0])).as_matrix()
+    shift[:3, 3] = shift_m
     T[after] = shift @ T[after]
     tum = tmp_path / "tip.tum"
     write_tum(tum, Trajectory(frames["t_camera_ns"].to_numpy()[truth["frame"].to_numpy()], T))
     processed = tmp_path / "processed"
-    params = EstimateParams(backend="replay", replay={"tip": str(tum)}, reject_jumps=reject)
-    res = run_estimate(interim, params, processed)
-    info = res.cameras["tip"]
+    estimate = EstimateParams(backend="replay", replay={"tip": str(tum)}, **params)
+    res = run_estimate(interim, estimate, processed)
     shape = pd.read_parquet(processed / "shape.parquet").set_index("frame")
     q = pd.read_parquet(tiny_raw / "tiny" / "truth" / "q.parquet").set_index("frame").loc[shape.index]
-    bend = np.hypot(shape["dx"] - q["dx"], shape["dy"] - q["dy"])
-    late = shape.index >= 66
+    return res, processed, np.hypot(shape["dx"] - q["dx"], shape["dy"] - q["dy"])
+
+
+@pytest.mark.parametrize("reject", [True, False])
+def test_a_pose_jump_that_stays_is_bridged(tiny_raw: Path, tmp_path: Path, reject: bool) -> None:
+    """Truth poses moved by 5 cm and 5 degrees from frame 66 on (ORB-SLAM3 re-placing a camera it
+    keeps tracking): the frames from just before the jump on are bridged by the rotation odometry
+    and the bending there follows the truth; used as tracked, the bending is off by the 5 degrees."""
+    from softpipe.stages.estimate import JUMP_SKIP
+
+    shift = [0.03, -0.04, 0.0]
+    res, processed, bend = _jumped_truth(tiny_raw, tmp_path, 5.0, shift, 0.0, reject_jumps=reject)
+    info = res.cameras["tip"]
+    late = bend.index >= 66
     assert bend[~late].max() < 1e-3
     if not reject:
         assert info["jumps"] == [] and info["frames_off_after_jump"] == 0
@@ -507,33 +523,12 @@ def test_a_jump_hidden_by_the_motion_is_seen_in_the_fit(tiny_raw: Path, tmp_path
     camera's steps, too few for the track's own jump test, but far off the PCC fit. Found there
     (fit_jump_steps) and bridged, the bending after it follows the truth; with fit_jump_steps 0 it
     is used as tracked."""
-    from scipy.spatial.transform import Rotation
+    from softpipe.stages.estimate import FIT_JUMP_SKIP
 
-    from softpipe.sources.trajectory import Trajectory, write_tum
-    from softpipe.stages.estimate import FIT_JUMP_SKIP, EstimateParams, run_estimate
-    from softpipe.stages.ingest import IngestParams, run_ingest
-
-    interim = tmp_path / "interim"
-    run_ingest(tiny_raw / "tiny", IngestParams(), interim)
-    frames = pd.read_parquet(interim / "frames.parquet").sort_values("frame")
-    truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
-    T = transform_from_pose7(truth[POSE].to_numpy())
-    T[:, :3, 3] += np.random.default_rng(2).normal(0.0, 0.0001, (len(T), 3))
-    after = truth["frame"].to_numpy() >= 66
-    shift = np.eye(4)
-    shift[:3, :3] = Rotation.from_rotvec(np.radians(3.0) * np.array([0.6, 0.8, 0.0])).as_matrix()
-    shift[:3, 3] = [0.006, -0.008, 0.0]
-    T[after] = shift @ T[after]
-    tum = tmp_path / "tip.tum"
-    write_tum(tum, Trajectory(frames["t_camera_ns"].to_numpy()[truth["frame"].to_numpy()], T))
-    processed = tmp_path / "processed"
-    params = EstimateParams(backend="replay", replay={"tip": str(tum)}, fit_jump_steps=steps)
-    res = run_estimate(interim, params, processed)
+    shift = [0.006, -0.008, 0.0]
+    res, processed, bend = _jumped_truth(tiny_raw, tmp_path, 3.0, shift, 1e-4, fit_jump_steps=steps)
     info = res.cameras["tip"]
-    shape = pd.read_parquet(processed / "shape.parquet").set_index("frame")
-    q = pd.read_parquet(tiny_raw / "tiny" / "truth" / "q.parquet").set_index("frame").loc[shape.index]
-    bend = np.hypot(shape["dx"] - q["dx"], shape["dy"] - q["dy"])
-    late = shape.index >= 66 + FIT_JUMP_SKIP
+    late = bend.index >= 66 + FIT_JUMP_SKIP
     if not steps:
         assert info["jumps"] == [] and info["frames_off_after_jump"] == 0  # the track's test misses it
         assert bend[late].mean() > 1e-3
