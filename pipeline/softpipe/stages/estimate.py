@@ -839,9 +839,8 @@ def _check_jumps(
         off = jump_off.get(name)
         if off is None or not off.any():
             continue
-        fitted = _fitted_poses(res, ci, s0_poses[name][1], t_traj)[:, :3, 3]
         rows = slam_rows[name]
-        apart = np.linalg.norm(rows[["s0_tx", "s0_ty", "s0_tz"]].to_numpy() - fitted, axis=1)
+        apart = np.linalg.norm(_fit_residual(rows, res, ci, s0_poses[name][1], t_traj), axis=1)
         d = apart[off & np.isfinite(apart)]
         if d.size == 0:
             continue
@@ -871,6 +870,15 @@ def _fitted_poses(res: Any, ci: int, t_c: NDArray[np.int64], t_traj: NDArray[np.
     fitted = np.full((len(t_c), 4, 4), np.nan)
     fitted[close] = np.asarray(res.T_S0_C_projected)[j[close], ci]
     return fitted
+
+
+def _fit_residual(
+    rows: pd.DataFrame, res: Any, ci: int, t_c: NDArray[np.int64], t_traj: NDArray[np.int64]
+) -> FloatArray:
+    """(N, 3): camera ``ci``'s SLAM positions in S0 (slam.parquet ``rows``) minus the positions the
+    projection ``res`` fits it at (:func:`_fitted_poses`), NaN where either is missing [m]."""
+    fitted = _fitted_poses(res, ci, t_c, t_traj)[:, :3, 3]
+    return np.asarray(rows[["s0_tx", "s0_ty", "s0_tz"]].to_numpy(), dtype=np.float64) - fitted
 
 
 def _jump_steps_said(jumps: list[dict[str, Any]]) -> list[str]:
@@ -1529,8 +1537,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         for k, ci in enumerate(order):
             name = spec.cameras[ci].name
             rows = slam_rows[name]
-            fitted = _fitted_poses(res, ci, s0_poses[name][1], t_traj)[:, :3, 3]
-            residual = rows[["s0_tx", "s0_ty", "s0_tz"]].to_numpy() - fitted
+            residual = _fit_residual(rows, res, ci, s0_poses[name][1], t_traj)
             used = (rows["state"].to_numpy() == "ok") & ~rows["bridged"].to_numpy() & ~jump_off[name]
             used &= np.all(np.isfinite(residual), axis=1)
             moved, found = _fit_jumps(residual, used, cam_info[name]["tie_frame"], params.fit_jump_steps)
