@@ -40,14 +40,24 @@ class _Worker:
         self.thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
-        while not self.stop:
-            if self.go_event.wait(0.003):  # polls like ORB-SLAM3's local mapping
-                self.go_event.clear()
-                _spin(self.busy_s)
-                self.done.set()
+        # Sleeps until woken, using no CPU while idle as ORB-SLAM3's local mapping does between
+        # keyframes (its 3 ms usleep loop costs microseconds). A Python thread polling every 3 ms
+        # instead takes the GIL on each wake-up and, on a loaded machine, can spend more than the
+        # pacer's idle allowance in one window, which made idle threads look busy.
+        while True:
+            self.go_event.wait()
+            self.go_event.clear()
+            if self.stop:
+                return
+            _spin(self.busy_s)
+            self.done.set()
 
     def go(self) -> None:
         self.done.clear()
+        self.go_event.set()
+
+    def end(self) -> None:
+        self.stop = True
         self.go_event.set()
 
 
@@ -59,7 +69,7 @@ def _watched(busy_s: float) -> Iterator[tuple[_Worker, ThreadWatch]]:
     try:
         yield worker, watch
     finally:
-        worker.stop = True
+        worker.end()
         worker.thread.join()
 
 
@@ -142,8 +152,8 @@ def test_the_mapper_pacer_waits_while_the_threads_work_and_not_after() -> None:
         pacer.before()  # nothing to do: fed after one idle window
         assert time.perf_counter() - t0 < 0.05
         info = pacer.info()
-        # The second frame waited on the work; the third may see the tail of the worker's polling
-        # (a Python thread's wake-ups cost more than ORB-SLAM3's usleep loop), but not wait on it.
+        # The second frame waited on the work; the third may see the last of it (the worker sets
+        # its event and goes back to sleep after the frame is tracked), but not wait on it.
         assert info["frames"] == 3 and 1 <= info["busy_frames"] <= 2 and info["interval_frames"] == 0
         assert info["threads_cpu_s"] >= 0.14
 
