@@ -465,7 +465,7 @@ def bridge_rotations(R_anchor: FloatArray, relative: FloatArray) -> tuple[FloatA
 #: :func:`fuse_rotations`: an anchor's rotation error (rad): SLAM's tracked frames (1.6-5 mrad on
 #: average against the truth on the paper-sim short robots, up to 15-45 mrad just before a loss;
 #: 3 mrad, not reweighted, gave a mean projected e_t of 0.118 % on the 63 trials of
-#: docs/results.md, first section; 10, reweighted, 0.105)
+#: docs/results.md, "The bridge refitted on the kinematic baselines ..."; 10, reweighted, 0.105)
 FUSE_SLAM_RAD = 0.01
 #: ... the exactly known straight start's
 FUSE_START_RAD = 0.0003
