@@ -762,9 +762,11 @@ def test_a_camera_lost_for_longer_than_orbslam3_waits_is_relocalised_in_its_map(
     tracks = {r: backend.run(seq, intr, {"trajectory_start": 25, "relocalize_s": r}) for r in (30.0, None)}
     back = slice(len(seq) - n_back, None)  # the frames seen again
     kept = tracks[30.0]
-    assert np.mean(kept.state[:100] == "ok") >= 0.8 and set(kept.state[100:220]) <= {"recently_lost", "lost"}
-    assert np.mean(kept.state[back] == "ok") >= 0.6, "".join(s[0] for s in kept.state)
-    assert not [e for e in kept.info["maps"] if e["frame"] >= 25]  # never gave its map up
+    said = "".join(s[0] for s in kept.state)  # ORB-SLAM3's draw, to read when an assertion fails
+    assert np.mean(kept.state[:100] == "ok") >= 0.8, said
+    assert set(kept.state[100:220]) <= {"recently_lost", "lost"}, said
+    assert np.mean(kept.state[back] == "ok") >= 0.6, said
+    assert not [e for e in kept.info["maps"] if e["frame"] >= 25], kept.info["maps"]  # never gave its map up
     # Relocalised where it was: with the similarity that fits the first pass to the rendered path,
     # the frames seen again are where they were rendered (measured 2-13 mm on the 185 mm path, first
     # pass 3-32 mm; a pose in another world frame would be off by the scene's size).
