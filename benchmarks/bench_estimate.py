@@ -20,7 +20,9 @@ of 20 a second, ``pace=rate``, unpaced, ``pace=none``, and every second frame, `
 COLMAP runs on a short clip (``--colmap-frames`` frames: 2/3 calibration move, 1/3 trajectory) at
 640x480 only: it is offline SfM at about a second a frame.
 Targets for ORB-SLAM3 on a 2-core machine: >= 30 frames/s at 640x480 and >= 15 at 960x540.
-Figures measured on a shared machine are provisional.
+Figures measured on a shared machine are provisional: the JSON's ``machine`` block (CPU model, load,
+a fixed ORB-extraction yardstick; benchmarks/machine_info.py) and each run's ``cpu_percent``
+(the host's ``steal`` among them) say what the machine gave.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from typing import Any
 
 import yaml
 
+from machine_info import CpuShare, describe
 from softpipe.params import parse_params
 from softpipe.sim.presets import TrialPlan, study_plans
 from softpipe.stages.estimate import EstimateParams, run_estimate
@@ -68,9 +71,10 @@ def _prepare(work: Path, width: int, height: int, frames: int | None) -> Path:
 
 def _time_estimate(interim: Path, out: Path, values: dict[str, Any]) -> dict[str, Any]:
     params = parse_params(EstimateParams, values)
-    t0 = time.perf_counter()
-    res = run_estimate(interim, params, out)
-    wall = time.perf_counter() - t0
+    with CpuShare() as cpu:
+        t0 = time.perf_counter()
+        res = run_estimate(interim, params, out)
+        wall = time.perf_counter() - t0
     doc = json.loads((out / "estimate.json").read_text(encoding="utf-8"))
     cams = doc["cameras"]
     frames = int(next(iter(cams.values()))["frames_total"])
@@ -85,6 +89,7 @@ def _time_estimate(interim: Path, out: Path, values: dict[str, Any]) -> dict[str
         },
         "scale_source": {c: v["scale_source"] for c, v in cams.items()},
         "warnings": len(res.warnings),
+        "cpu_percent": cpu.result,  # busy / idle / iowait / steal over the run, whole machine
     }
 
 
@@ -96,6 +101,7 @@ def _summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     row["frames_per_s_runs"] = [r["frames_per_s"] for r in runs]
     row["tracked_fraction_runs"] = [r["tracked_fraction"] for r in runs]
     row["slam_runs_runs"] = [r["slam_runs"] for r in runs]
+    row["steal_percent_runs"] = [(r["cpu_percent"] or {}).get("steal") for r in runs]
     return row
 
 
@@ -137,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     backends = a.backends.split(",")
     variants = [{}] + [_variant(v) for v in (a.variant or ["pace=rate", "pace=none", "stride=2"])]
+    machine = describe()
     with tempfile.TemporaryDirectory(prefix="bench_estimate_") as tmp:
         work = a.keep or Path(tmp)
         results: list[dict[str, Any]] = []
@@ -178,7 +185,13 @@ def main(argv: list[str] | None = None) -> int:
             )
     print(
         json.dumps(
-            {"benchmark": "estimate stage", "trial": TRIAL, "cpus": os.cpu_count(), "results": results},
+            {
+                "benchmark": "estimate stage",
+                "trial": TRIAL,
+                "cpus": os.cpu_count(),
+                "machine": machine,
+                "results": results,
+            },
             indent=1,
         )
     )

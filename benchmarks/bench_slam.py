@@ -28,15 +28,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tests.test_orbslam3 import bending_trajectory, intrinsics, sequence
 
+from machine_info import CpuShare, describe
 from softpipe.slam import get_backend
 from softpipe.slam.orbslam3 import DEFAULTS as ORB_DEFAULTS
 from softpipe.sources.video import iter_frames, write_video
 
 
 def _measure(backend: str, frames, intr, params: dict) -> dict:  # type: ignore[no-untyped-def]
-    t0 = time.perf_counter()
-    tr = get_backend(backend).run(frames, intr, params)
-    wall = time.perf_counter() - t0
+    with CpuShare() as cpu:
+        t0 = time.perf_counter()
+        tr = get_backend(backend).run(frames, intr, params)
+        wall = time.perf_counter() - t0
     n = len(tr)
     return {
         "frames": n,
@@ -44,6 +46,7 @@ def _measure(backend: str, frames, intr, params: dict) -> dict:  # type: ignore[
         "frames_per_s": n / wall if wall > 0 else None,
         "tracked_fraction": tr.tracked_fraction,
         "backend_timings": {k: v for k, v in tr.info.get("timings", {}).items() if isinstance(v, float)},
+        "cpu_percent": cpu.result,  # busy / idle / iowait / steal over the run, whole machine
     }
 
 
@@ -53,6 +56,7 @@ def main() -> None:
     ap.add_argument("--sizes", default="640x480,960x540")
     ap.add_argument("--colmap-frames", type=int, default=20)
     args = ap.parse_args()
+    machine = describe()
     poses = bending_trajectory(n_calib=30, n_traj=120)
     rows = []
     for size in args.sizes.split(","):
@@ -81,7 +85,7 @@ def main() -> None:
                     row["decode_included"] = _measure(backend, decoded, intr, params)
                     rows.append(row)
                     print(json.dumps(row), file=sys.stderr)
-    print(json.dumps({"sequence_frames": len(poses), "results": rows}, indent=1))
+    print(json.dumps({"sequence_frames": len(poses), "machine": machine, "results": rows}, indent=1))
 
 
 if __name__ == "__main__":

@@ -24,7 +24,8 @@ after projection, tracked fraction, scale and its source, warnings, failure reas
 (Tables II/III style per (trajectory, length): mean ± std (min, max) over start poses via
 softpipe.stages.report.aggregate_rows, plus the fraction of trials whose every camera tracked
 >= 95 % of its frames), ``paper`` (the seed paper's means for the same cells, where it has
-them) and ``timings_s`` (wall time of each stage, summed over the trials it ran).
+them), ``timings_s`` (wall time of each stage, summed over the trials it ran, and the machine's
+CPU shares over it: busy, idle, iowait, steal) and ``machine`` (benchmarks/machine_info.py).
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ from typing import Any
 
 import yaml
 
+from machine_info import CpuShare, describe
 from softpipe.errors import ConfigError, SoftpipeError
 from softpipe.sim.presets import STUDIES, TrialPlan, study_plans
 from softpipe.stages.batch import TrialOutcome, run_stage_batch
@@ -306,6 +308,7 @@ def run_study(
             estimate[key] = value
     params_path.write_text(yaml.safe_dump({"estimate": estimate}), encoding="utf-8")
     timings: dict[str, Any] = {}
+    machine = describe()
 
     if map_frames:
         plans = [dataclasses.replace(p, map_frames=map_frames) for p in plans]
@@ -346,8 +349,13 @@ def run_study(
     )
     for stage, src, dst, interim_root in stages:
         t0 = time.perf_counter()
-        outs = run_stage_batch(stage, src, dst, params_path, interim_root=interim_root, progress=_log)
-        timings[stage] = {**_outcomes(outs, wanted), "wall_s_all_trials": round(time.perf_counter() - t0, 2)}
+        with CpuShare() as cpu:
+            outs = run_stage_batch(stage, src, dst, params_path, interim_root=interim_root, progress=_log)
+        timings[stage] = {
+            **_outcomes(outs, wanted),
+            "wall_s_all_trials": round(time.perf_counter() - t0, 2),
+            "cpu_percent": cpu.result,  # busy / idle / iowait / steal over the stage, whole machine
+        }
     if report:
         t0 = time.perf_counter()
         res = run_report(trials, ReportParams.model_validate({"pdf": False}), report_dir)
@@ -369,7 +377,7 @@ def run_study(
         "cells_tracked_95": tracked_cells(records, paper),
         "trials": records,
         "timings_s": timings,
-        "machine": {"cpus": os.cpu_count()},
+        "machine": machine,
     }
 
 

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pandas as pd
@@ -14,23 +11,9 @@ from scipy.spatial.transform import Rotation
 
 from softpipe.geometry import transform_from_pose7
 from softpipe.sources.trajectory import read_tum
+from tests._bench import load_bench
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-
-
-def _load() -> ModuleType:
-    sys.path.insert(0, str(BENCH))  # reproject imports study from its own folder
-    try:
-        spec = importlib.util.spec_from_file_location("softpipe_bench_reproject", BENCH / "reproject.py")
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        return module
-    finally:
-        sys.path.remove(str(BENCH))
-
-
-reproject = _load()
+reproject = load_bench("reproject")
 
 
 def test_replay_files_hold_the_tracked_frames_at_camera_clock_times(tmp_path: Path) -> None:

@@ -2,30 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import pytest
 
 from softpipe.errors import ConfigError
+from tests._bench import load_bench
 
-
-def _load_study() -> ModuleType:
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "study.py"
-    spec = importlib.util.spec_from_file_location("softpipe_bench_study", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-study = _load_study()
+study = load_bench("study")
 
 
 def _write(path: Path, doc: dict[str, Any]) -> None:
