@@ -118,6 +118,7 @@ sys.path.insert(0, {root!r})
 if __name__ == "__mp_main__":  # imported by multiprocessing, not run
     with open({log!r}, "a") as fh:
         fh.write(f"{{os.getpid()}}\\n")
+import script_neighbour  # a module beside the script, found through the script's own folder
 from softpipe.stages import workers
 from tests._children import modules_child
 
@@ -142,6 +143,7 @@ def test_the_fork_server_imports_the_main_script_once_for_all_its_children(tmp_p
     script = tmp_path / "main_script.py"
     root = str(Path(__file__).resolve().parents[1])
     script.write_text(_MAIN_SCRIPT.format(root=root, log=str(log)))
+    (tmp_path / "script_neighbour.py").write_text("VALUE = 1\n")
     env = {k: v for k, v in os.environ.items() if k != "SOFTPIPE_FORKSERVER_MAIN"}
     out = subprocess.run(
         [sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=True, env=env
@@ -151,6 +153,7 @@ def test_the_fork_server_imports_the_main_script_once_for_all_its_children(tmp_p
     assert len(servers) == 1 and len({pid for pid, _ in doc["answers"]}) == 3
     assert log.read_text().split() == [str(servers.pop())]  # the server, once; no child
     assert doc["env"] is None  # the parent's environment is as it was
+    assert "could not import" not in out.stderr, out.stderr
 
 
 def test_a_fork_server_that_cannot_start_gives_way_to_spawn(monkeypatch: pytest.MonkeyPatch) -> None:

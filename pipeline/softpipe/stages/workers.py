@@ -101,6 +101,12 @@ def _import_parent_main() -> None:
         return
     from multiprocessing import process, spawn
 
+    # The script's own folder first on the path, as `python script.py` has it, so that the script's
+    # imports of its neighbours (benchmarks/study.py imports machine_info) resolve: the server was
+    # started with `python -c`, and CPython before gh-126631's fix ignores the parent's sys.path.
+    folder = os.path.dirname(os.path.realpath(path))
+    if folder not in sys.path:
+        sys.path.insert(0, folder)
     current = process.current_process()
     current._inheriting = True  # type: ignore[attr-defined]  # as forkserver.main sets it
     try:
