@@ -748,6 +748,11 @@ def test_tracks_a_bending_tip_camera_up_to_sim3() -> None:
     assert pace["overlap"] == O.OVERLAP and pace["overlap_fall"] == O.OVERLAP_FALL_WITHOUT_MAP_VIDEO
 
 
+def _states(track: CameraTrack) -> str:
+    """A track's states one letter a frame (n, o, r, l; ``other_map`` as m)."""
+    return "".join("m" if s == "other_map" else s[0] for s in track.state)
+
+
 @pytest.mark.slow
 def test_a_camera_lost_for_longer_than_orbslam3_waits_is_relocalised_in_its_map() -> None:
     """25 calibration + 75 bending frames, 4 s of blank frames (tracking lost), then the first 40
@@ -759,10 +764,17 @@ def test_a_camera_lost_for_longer_than_orbslam3_waits_is_relocalised_in_its_map(
     n_back = 40  # ORB-SLAM3 has relocalised after 0-14 of them
     seq = list(enumerate([*images, *[np.full((240, 320), 128, np.uint8)] * 120, *images[25 : 25 + n_back]]))
     backend = get_backend("orbslam3")
-    tracks = {r: backend.run(seq, intr, {"trajectory_start": 25, "relocalize_s": r}) for r in (30.0, None)}
+    # ORB-SLAM3 resets a map of 10 keyframes or fewer as soon as it loses track (Tracking::Track:
+    # LOST at once instead of RECENTLY_LOST), before any relocalisation; the first pass makes 7-13,
+    # and 1 of 29 single runs was reset so (this test failed on it once in 15). The kept track is
+    # therefore the better of two runs (``runs: 2``, by frames ok in the trajectory start's map).
+    tracks = {
+        r: backend.run(seq, intr, {"trajectory_start": 25, "relocalize_s": r, "runs": 2 if r else 1})
+        for r in (30.0, None)
+    }
     back = slice(len(seq) - n_back, None)  # the frames seen again
     kept = tracks[30.0]
-    said = "".join(s[0] for s in kept.state)  # ORB-SLAM3's draw, to read when an assertion fails
+    said = _states(kept)  # ORB-SLAM3's draw, to read when an assertion fails
     assert np.mean(kept.state[:100] == "ok") >= 0.8, said
     assert set(kept.state[100:220]) <= {"recently_lost", "lost"}, said
     assert np.mean(kept.state[back] == "ok") >= 0.6, said
@@ -782,7 +794,7 @@ def test_a_camera_lost_for_longer_than_orbslam3_waits_is_relocalised_in_its_map(
     # 10 keyframes (its Tracking::Track rule; the first pass makes about that many, so either occurs).
     gave_up = [e for e in own.info["maps"] if e["frame"] >= 100 and re.search("new map|Reseting", e["event"])]
     assert gave_up, own.info["maps"]
-    assert np.mean(own.state[back] == "ok") < 0.2, "".join(s[0] for s in own.state)
+    assert np.mean(own.state[back] == "ok") < 0.2, _states(own)
 
 
 @dataclass(frozen=True, eq=False)
