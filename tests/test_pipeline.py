@@ -221,6 +221,70 @@ def test_a_map_scaled_far_from_the_scene_depth_is_tracked_again(
 
 
 @pytest.mark.parametrize(
+    ("map_video", "shrink", "check", "source"),
+    [
+        (True, 1.5, 1.25, "kinematics"),
+        (True, 1.1, 1.25, "calibration"),
+        (False, 1.5, 1.25, "calibration"),
+        (True, 1.5, None, "calibration"),
+    ],
+)
+def test_with_a_map_video_a_calibration_scale_far_from_the_kinematic_one_gives_way_to_it(
+    tiny_raw: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    map_video: bool,
+    shrink: float,
+    check: float | None,
+    source: str,
+) -> None:
+    """ORB-SLAM3 stand-in: the true poses (1 SLAM unit = 1 m, so the kinematic scale is 1), except
+    that the calibration move's SLAM length is ``shrink`` times too short, so its scale is ``shrink``
+    m per unit. With a map video and a ratio beyond ``map_video_scale_check`` the kinematic scale is
+    used, with a warning; within it, without a map video, or with the check off, the calibration's."""
+    import softpipe.stages.estimate as E
+    from softpipe.slam.base import CameraTrack
+    from softpipe.stages.ingest import IngestParams, run_ingest
+
+    interim = tmp_path / "interim"
+    run_ingest(tiny_raw / "tiny", IngestParams(), interim)
+    truth = pd.read_parquet(tiny_raw / "tiny" / "truth" / "camera_poses.parquet").sort_values("frame")
+    T_true = transform_from_pose7(truth[POSE].to_numpy())
+    end = 29  # the calibration move's last frame (30 calibration frames)
+    T_slam = T_true.copy()
+    T_slam[:end, :3, 3] = T_true[end, :3, 3] + (T_true[:end, :3, 3] - T_true[end, :3, 3]) / shrink
+
+    def fake_backend(backend: str, video: object, intr: object, params: dict, **kw: object) -> CameraTrack:
+        n = len(T_slam)
+        info = {
+            "map_video": {"used": map_video, "map_segments": 1, "last_state": "ok", "tracked_fraction": 1.0}
+        }
+        state = np.full(n, "ok", dtype="<U16")
+        return CameraTrack(
+            "orbslam3", np.arange(n), T_slam.copy(), state, np.full(n, 100), np.zeros(n, int), info=info
+        )
+
+    monkeypatch.setattr(E, "_run_backend", fake_backend)
+    params = E.EstimateParams(backend="orbslam3", bridge_lost=False, map_video_scale_check=check)
+    res = E.run_estimate(interim, params, tmp_path / "processed")
+    info = res.cameras["tip"]
+    assert info["scale_source"] == source
+    diag = info["scale_diagnostics"]
+    warned = [w for w in res.warnings if "the kinematic scale is used" in w]
+    if source == "kinematics":
+        assert info["scale"] == pytest.approx(1.0, rel=0.02)
+        assert diag["calibration"]["method"] == "baseline"
+        assert diag["calibration"]["calibration_to_kinematic"] == pytest.approx(shrink, rel=0.02)
+        assert len(warned) == 1 and f"{shrink:.2f} times the kinematic scale" in warned[0]
+        return
+    assert info["scale"] == pytest.approx(shrink, rel=1e-3) and not warned
+    checked = map_video and check is not None
+    assert ("calibration_to_kinematic" in diag) == checked
+    if checked:
+        assert diag["calibration_to_kinematic"] == pytest.approx(shrink, rel=0.02)
+
+
+@pytest.mark.parametrize(
     ("map_video", "units", "retry_units", "kept", "late"),
     [
         (True, 0.7, 0.14, "retry", False),

@@ -77,6 +77,13 @@ class EstimateParams(BaseModel):
         description="tracked frames fitted at each end of the calibration move (1: the end poses themselves; "
         "more: a robust line through them, for a move that is still moving at its ends)",
     )
+    map_video_scale_check: float | None = Field(
+        1.25,
+        gt=1.0,
+        description="auto scale with a map video: where the calibration move's scale and the kinematic "
+        "scale differ by more than this factor, the kinematic one is used, with a warning (a short move "
+        "tracked in a map built elsewhere can be mostly SLAM jitter); null: the calibration's always",
+    )
     recently_lost_max_frames: int = Field(
         10,
         ge=0,
@@ -1252,9 +1259,15 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                         "ORB-SLAM3 starts its map at one unit of depth): the SLAM map's scale, and with it "
                         "this camera's translation, is suspect"
                     )
-        if not use_calib:
+        kinematic: tuple[float, dict[str, Any]] | None = None
+        if use_calib and map_first and params.scale == "auto" and params.map_video_scale_check is not None:
+            # Tracked in the map a map video built, the move's SLAM length is not tied to the map's
+            # scale as on a map started on the move itself, and a short move far from the scene can be
+            # mostly jitter: on 96 map-video cameras the kinematic scale agreed within 1.2 times on
+            # 91, and the 5 beyond 1.25 were calibration scales 1.27-1.57 times too large
+            # (docs/results.md, "the kinematic scale beside the calibration on map-video runs").
             q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), lambdas, max_bend)
-            scale, diag = align.scale_from_kinematics(
+            kinematic = align.scale_from_kinematics(
                 T_slam,
                 robot,
                 ci,
@@ -1263,6 +1276,31 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 lambda_R=lambdas[robot.cameras[ci].segment],
                 max_bend_rad=max_bend,
             )
+            ratio = scale / kinematic[0]
+            diag["kinematic_scale"], diag["calibration_to_kinematic"] = float(kinematic[0]), float(ratio)
+            check = math.log(params.map_video_scale_check)
+            if not kinematic[1].get("at_bound") and abs(math.log(ratio)) > check:
+                cam_w.append(
+                    f"camera {cam.name}: the calibration move gives {scale:.3g} m per SLAM unit, {ratio:.2f} "
+                    f"times the kinematic scale {kinematic[0]:.3g}; tracked in the map video's map, the move "
+                    "is too short to set the scale: the kinematic scale is used (map_video_scale_check "
+                    f"{params.map_video_scale_check:g})"
+                )
+                kinematic[1]["calibration"] = diag
+                use_calib = False
+        if not use_calib:
+            if kinematic is None:
+                q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), lambdas, max_bend)
+                kinematic = align.scale_from_kinematics(
+                    T_slam,
+                    robot,
+                    ci,
+                    tie,
+                    q_proximal=q_prox,
+                    lambda_R=lambdas[robot.cameras[ci].segment],
+                    max_bend_rad=max_bend,
+                )
+            scale, diag = kinematic
             source = "kinematics"
             if map_first and depth and units is not None:
                 # Recorded for a kinematic scale too: a retry sent back by the map-depth check is
