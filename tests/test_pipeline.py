@@ -221,12 +221,14 @@ def test_a_map_scaled_far_from_the_scene_depth_is_tracked_again(
 
 
 @pytest.mark.parametrize(
-    ("map_video", "shrink", "check", "source"),
+    ("map_video", "shrink", "check", "units", "source"),
     [
-        (True, 1.5, 1.25, "kinematics"),
-        (True, 1.1, 1.25, "calibration"),
-        (False, 1.5, 1.25, "calibration"),
-        (True, 1.5, None, "calibration"),
+        (True, 1.5, 1.25, 0.14, "kinematics"),
+        (True, 1.1, 1.25, 0.14, "calibration"),
+        (True, 1.5, 1.25, 0.14 / 1.5, "calibration"),  # the scene depth sides with the calibration
+        (True, 1.5, 1.25, None, "calibration"),  # no depth to arbitrate
+        (False, 1.5, 1.25, 0.14, "calibration"),
+        (True, 1.5, None, 0.14, "calibration"),
     ],
 )
 def test_with_a_map_video_a_calibration_scale_far_from_the_kinematic_one_gives_way_to_it(
@@ -236,12 +238,16 @@ def test_with_a_map_video_a_calibration_scale_far_from_the_kinematic_one_gives_w
     map_video: bool,
     shrink: float,
     check: float | None,
+    units: float | None,
     source: str,
 ) -> None:
     """ORB-SLAM3 stand-in: the true poses (1 SLAM unit = 1 m, so the kinematic scale is 1), except
     that the calibration move's SLAM length is ``shrink`` times too short, so its scale is ``shrink``
-    m per unit. With a map video and a ratio beyond ``map_video_scale_check`` the kinematic scale is
-    used, with a warning; within it, without a map video, or with the check off, the calibration's."""
+    m per unit; the move's image motion shows a scene 0.14 m away and its tracked points lie
+    ``units`` away in SLAM units. With a map video, a ratio beyond ``map_video_scale_check`` and the
+    kinematic scale putting those points nearer the scene depth, the kinematic scale is used, with
+    a warning; otherwise (within the check, the depth siding with the calibration or not measured,
+    no map video, the check off) the calibration's."""
     import softpipe.stages.estimate as E
     from softpipe.slam.base import CameraTrack
     from softpipe.stages.ingest import IngestParams, run_ingest
@@ -256,16 +262,21 @@ def test_with_a_map_video_a_calibration_scale_far_from_the_kinematic_one_gives_w
 
     def fake_backend(backend: str, video: object, intr: object, params: dict, **kw: object) -> CameraTrack:
         n = len(T_slam)
-        info = {
+        info: dict[str, object] = {
             "map_video": {"used": map_video, "map_segments": 1, "last_state": "ok", "tracked_fraction": 1.0}
         }
+        if units is not None:
+            info["wide_start"] = {"scene_depth_m": 0.14}
+            info["tracked_depth"] = {"frames": list(range(30)), "median": [units] * 30}
         state = np.full(n, "ok", dtype="<U16")
         return CameraTrack(
             "orbslam3", np.arange(n), T_slam.copy(), state, np.full(n, 100), np.zeros(n, int), info=info
         )
 
     monkeypatch.setattr(E, "_run_backend", fake_backend)
-    params = E.EstimateParams(backend="orbslam3", bridge_lost=False, map_video_scale_check=check)
+    params = E.EstimateParams(
+        backend="orbslam3", bridge_lost=False, map_video_scale_check=check, scale_retry=False
+    )
     res = E.run_estimate(interim, params, tmp_path / "processed")
     info = res.cameras["tip"]
     assert info["scale_source"] == source
@@ -275,6 +286,7 @@ def test_with_a_map_video_a_calibration_scale_far_from_the_kinematic_one_gives_w
         assert info["scale"] == pytest.approx(1.0, rel=0.02)
         assert diag["calibration"]["method"] == "baseline"
         assert diag["calibration"]["calibration_to_kinematic"] == pytest.approx(shrink, rel=0.02)
+        assert diag["calibration"]["kinematic_scale_to_map_depth"] == pytest.approx(1.0, rel=0.02)
         assert len(warned) == 1 and f"{shrink:.2f} times the kinematic scale" in warned[0]
         return
     assert info["scale"] == pytest.approx(shrink, rel=1e-3) and not warned
@@ -282,6 +294,7 @@ def test_with_a_map_video_a_calibration_scale_far_from_the_kinematic_one_gives_w
     assert ("calibration_to_kinematic" in diag) == checked
     if checked:
         assert diag["calibration_to_kinematic"] == pytest.approx(shrink, rel=0.02)
+        assert ("kinematic_scale_to_map_depth" in diag) == (units is not None)
 
 
 @pytest.mark.parametrize(

@@ -1265,7 +1265,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             # scale as on a map started on the move itself, and a short move far from the scene can be
             # mostly jitter: on 96 map-video cameras the kinematic scale agreed within 1.2 times on
             # 91, and the 5 beyond 1.25 were calibration scales 1.27-1.57 times too large
-            # (docs/results.md, "the kinematic scale beside the calibration on map-video runs").
+            # (docs/results.md, "The kinematic scale beside the calibration on map-video runs").
             q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), lambdas, max_bend)
             kinematic = align.scale_from_kinematics(
                 T_slam,
@@ -1278,13 +1278,24 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             )
             ratio = scale / kinematic[0]
             diag["kinematic_scale"], diag["calibration_to_kinematic"] = float(kinematic[0]), float(ratio)
+            # The scene depth of the move's image motion arbitrates: the kinematic scale must put the
+            # map's points nearer that depth than the calibration scale does. A SLAM track the PCC
+            # model cannot fit has a flat kinematic cost whose optimum can be any small scale (seen:
+            # 0.1 against 3.05 m per unit, 0.03 of the scene depth, where the calibration gave 0.22).
+            c_off = k_off = None
+            if units is not None and depth:
+                diag["kinematic_scale_to_map_depth"] = float(kinematic[0] * units / depth)
+                c_off = _log_off(scale * units / depth)
+                k_off = _log_off(diag["kinematic_scale_to_map_depth"])
             check = math.log(params.map_video_scale_check)
-            if not kinematic[1].get("at_bound") and abs(math.log(ratio)) > check:
+            sided = c_off is not None and k_off is not None and k_off < c_off
+            if not kinematic[1].get("at_bound") and abs(math.log(ratio)) > check and sided:
                 cam_w.append(
                     f"camera {cam.name}: the calibration move gives {scale:.3g} m per SLAM unit, {ratio:.2f} "
-                    f"times the kinematic scale {kinematic[0]:.3g}; tracked in the map video's map, the move "
-                    "is too short to set the scale: the kinematic scale is used (map_video_scale_check "
-                    f"{params.map_video_scale_check:g})"
+                    f"times the kinematic scale {kinematic[0]:.3g}, which puts the map's points nearer the "
+                    f"scene depth of the move's image motion ({depth:.2g} m); tracked in the map video's "
+                    "map, the move is too short to set the scale: the kinematic scale is used "
+                    f"(map_video_scale_check {params.map_video_scale_check:g})"
                 )
                 kinematic[1]["calibration"] = diag
                 use_calib = False
