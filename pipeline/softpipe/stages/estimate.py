@@ -403,6 +403,32 @@ def segment_lambdas(params: EstimateParams, robot: Any) -> tuple[float, ...]:
     return tuple(params.lambda_R_1m * math.sqrt(seg.length_m) for seg in robot.segments)
 
 
+def _kinematic_scale(
+    T_slam: FloatArray,
+    robot: Any,
+    camera_index: int,
+    tie: int,
+    s0_poses: dict[str, tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]],
+    frames: NDArray[np.int64],
+    lambda_R: tuple[float, ...],
+    max_bend_rad: float | None,
+) -> tuple[float, dict[str, Any]]:
+    """:func:`softpipe.slam.align.scale_from_kinematics` of camera ``camera_index``'s SLAM poses,
+    the segments proximal to its own fitted to the proximal cameras' S0 poses (:func:`_proximal_q`)."""
+    from softpipe.slam import align
+
+    q_prox = _proximal_q(robot, camera_index, s0_poses, frames, lambda_R, max_bend_rad)
+    return align.scale_from_kinematics(
+        T_slam,
+        robot,
+        camera_index,
+        tie,
+        q_proximal=q_prox,
+        lambda_R=lambda_R[robot.cameras[camera_index].segment],
+        max_bend_rad=max_bend_rad,
+    )
+
+
 def _proximal_q(
     robot: Any,
     camera_index: int,
@@ -1266,15 +1292,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             # mostly jitter: on 96 map-video cameras the kinematic scale agreed within 1.2 times on
             # 91, and the 5 beyond 1.25 were calibration scales 1.27-1.57 times too large
             # (docs/results.md, "The kinematic scale beside the calibration on map-video runs").
-            q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), lambdas, max_bend)
-            kinematic = align.scale_from_kinematics(
-                T_slam,
-                robot,
-                ci,
-                tie,
-                q_proximal=q_prox,
-                lambda_R=lambdas[robot.cameras[ci].segment],
-                max_bend_rad=max_bend,
+            kinematic = _kinematic_scale(
+                T_slam, robot, ci, tie, s0_poses, fdf["frame"].to_numpy(), lambdas, max_bend
             )
             ratio = scale / kinematic[0]
             diag["kinematic_scale"], diag["calibration_to_kinematic"] = float(kinematic[0]), float(ratio)
@@ -1301,15 +1320,8 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 use_calib = False
         if not use_calib:
             if kinematic is None:
-                q_prox = _proximal_q(robot, ci, s0_poses, fdf["frame"].to_numpy(), lambdas, max_bend)
-                kinematic = align.scale_from_kinematics(
-                    T_slam,
-                    robot,
-                    ci,
-                    tie,
-                    q_proximal=q_prox,
-                    lambda_R=lambdas[robot.cameras[ci].segment],
-                    max_bend_rad=max_bend,
+                kinematic = _kinematic_scale(
+                    T_slam, robot, ci, tie, s0_poses, fdf["frame"].to_numpy(), lambdas, max_bend
                 )
             scale, diag = kinematic
             source = "kinematics"
