@@ -81,8 +81,9 @@ class EstimateParams(BaseModel):
         1.25,
         gt=1.0,
         description="auto scale with a map video: where the calibration move's scale and the kinematic "
-        "scale differ by more than this factor, the kinematic one is used, with a warning (a short move "
-        "tracked in a map built elsewhere can be mostly SLAM jitter); null: the calibration's always",
+        "scale differ by more than this factor and the kinematic one puts the points tracked during the "
+        "move nearer the scene depth their image motion shows, the kinematic one is used, with a warning "
+        "(a short move tracked in a map built elsewhere can be mostly SLAM jitter); null: never",
     )
     recently_lost_max_frames: int = Field(
         10,
