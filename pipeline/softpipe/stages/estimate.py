@@ -1305,7 +1305,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             c_off = k_off = None
             if units is not None and depth:
                 diag["kinematic_scale_to_map_depth"] = float(kinematic[0] * units / depth)
-                c_off = _log_off(scale * units / depth)
+                c_off = _log_off(diag["scale_to_map_depth"])  # put there by _put_map_depth above
                 k_off = _log_off(diag["kinematic_scale_to_map_depth"])
             check = math.log(params.map_video_scale_check)
             sided = c_off is not None and k_off is not None and k_off < c_off
