@@ -117,6 +117,25 @@ def test_flow_of_a_sideways_move_over_a_plane_is_f_dx_over_z() -> None:
     assert energy(blurred, 0) > 0.8 * energy(sharp, 0)
 
 
+def test_view_depths_of_a_tilted_plane_follow_its_equation() -> None:
+    """Known answer: a camera 0.8 m above the plane z = 0, looking straight down, sees it at 0.8 m
+    everywhere; tilted about its x axis by t, a pixel row v sees it at h / (cos t + sin t (v - cy) / fy)
+    along the optical axis, whatever the column."""
+    scene = Scene("plane")
+    tex, _ = checkerboard_texture(9, 9, 64)
+    scene.add(np.array([-5.0, -5.0, 0.0]), np.array([10.0, 0, 0]), np.array([0, 10.0, 0]), tex)
+    cam = PinholeCamera.from_fov(640, 480, 60.0)
+    r = Renderer(cam, scene, RenderOptions.clean(), seed=0)
+    np.testing.assert_allclose(r.view_depths(_looking_down(np.zeros(3), 0.8), n=5), 0.8, atol=1e-9)
+    t = np.radians(20.0)
+    depths = r.view_depths(_looking_down(np.zeros(3), 0.8, t), n=5).reshape(5, 5)
+    K = r.canvas_K
+    v = np.linspace(0.05, 0.95, 5) * r._canvas_size[1]
+    expected = 0.8 / (np.cos(t) + np.sin(t) * (v - K[1, 2]) / K[1, 1])
+    np.testing.assert_allclose(depths, np.repeat(expected[:, None], 5, axis=1), rtol=1e-9)
+    assert np.ptp(depths) > 0.1  # the tilt shows
+
+
 def test_rolling_shutter_keeps_the_centre_row() -> None:
     scene = Scene("plane")
     tex, _ = checkerboard_texture(7, 5, 16)

@@ -300,6 +300,14 @@ class Renderer:
         prev = (Pc[front] @ self._Kc.T)[:, :2] / Pc[front, 2:3]
         return np.asarray((px[good][front] - prev).mean(axis=0), dtype=np.float64)
 
+    def view_depths(self, T_E_C: FloatArray, n: int = 7) -> FloatArray:
+        """Depths (m, along the optical axis) of the scene at an ``n`` x ``n`` grid spread over the
+        view from pose ``T_E_C`` (5 to 95 % of its width and height); NaN where no face is hit."""
+        W, H = self._canvas_size
+        gx, gy = np.meshgrid(np.linspace(0.05, 0.95, n) * W, np.linspace(0.05, 0.95, n) * H)
+        P = self._ray_hits(T_E_C, np.column_stack([gx.ravel(), gy.ravel()]))
+        return np.asarray((P - T_E_C[:3, 3]) @ T_E_C[:3, 2], dtype=np.float64)
+
     # ------------------------------------------------------------------ frames
 
     def exposure_gain(self, frame: int) -> float:

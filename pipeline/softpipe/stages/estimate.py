@@ -336,6 +336,76 @@ def _wait_for_child(receive: Any, beats: Any, timeout_s: float | None, stall_s: 
 #: Below this tracked fraction of its trajectory an ORB-SLAM3 camera without a map video gets a hint
 #: to record one (on paper-sim a map video raised the mean tracked fraction from 0.74 to 0.99).
 _MAP_VIDEO_HINT_BELOW = 0.9
+#: ... and the hint says the trial's geometry explains the loss where fewer than this share of its
+#: frames had the baseline monocular SLAM needs (softpipe.slam.parallax; docs/results.md, "The
+#: baseline a path gives monocular SLAM").
+_PARALLAX_EXPLAINS_BELOW = 0.9
+
+
+def _scene_depth(info: dict[str, Any]) -> tuple[float | None, str]:
+    """Metric depth of the scene a camera saw at the start, and where it came from: the image motion
+    of the calibration move (``fx * baseline / displacement``, ORB-SLAM3's wide_start step), else the
+    median depth of the map points it tracked before the trajectory start, times its scale."""
+    backend = dict(info.get("backend_info") or {})
+    moved = (backend.get("wide_start") or {}).get("scene_depth_m")
+    if moved is not None and math.isfinite(moved) and moved > 0:
+        return float(moved), "calibration move's image motion"
+    medians = np.asarray((backend.get("tracked_depth") or {}).get("median", []), np.float64)
+    medians = medians[np.isfinite(medians) & (medians > 0)]
+    if medians.size and math.isfinite(info["scale"]):
+        return float(np.median(medians)) * float(info["scale"]), "map points tracked before t0, scaled"
+    return None, "none"
+
+
+def _parallax(
+    info: dict[str, Any],
+    s0: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]],
+    projected: NDArray[np.float64],
+    window_deg: float,
+) -> dict[str, Any]:
+    """softpipe.slam.parallax.parallax_budget of one camera: its S0 poses before the trajectory start
+    (the calibration move), then its PCC-projected poses, at the scene depth of :func:`_scene_depth`."""
+    from softpipe.slam.parallax import parallax_budget
+
+    frames, _, T_meas = s0
+    before = T_meas[frames < info["trajectory_start_frame"]]
+    depth, source = _scene_depth(info)
+    budget = parallax_budget(
+        np.concatenate([before, projected]), len(before), math.nan if depth is None else depth, window_deg
+    )
+    budget["scene_depth_source"] = source
+    budget["poses"] = "S0 poses before t0, PCC-projected poses from t0 on"
+    return budget
+
+
+def _map_video_hint(name: str, info: dict[str, Any], budget: dict[str, Any]) -> str | None:
+    """The warning that suggests a map video for an ORB-SLAM3 camera tracked below
+    :data:`_MAP_VIDEO_HINT_BELOW` without one, with what its path's baseline says of the loss."""
+    tracked = info["tracked_fraction"]
+    mapped = bool(((info.get("backend_info") or {}).get("map_video") or {}).get("used"))
+    if mapped or tracked >= _MAP_VIDEO_HINT_BELOW:
+        return None
+    text = f"camera {name}: ORB-SLAM3 tracked {tracked:.0%} of the trajectory frames"
+    share = budget.get("fraction")
+    if share is not None:
+        text += (
+            f"; {share:.0%} of all its trajectory frames had an earlier view within "
+            f"{budget['window_deg']:.0f} deg seen from at least {budget['min_baseline_to_depth']:.0%} of "
+            f"the scene depth ({budget['scene_depth_m']:.1f} m) away, the baseline at which ORB-SLAM3 "
+            "maps what the camera newly sees (1.15 deg of parallax)"
+        )
+    if share is None or share < _PARALLAX_EXPLAINS_BELOW:
+        text += "; a tip camera that turns far but moves little sees what its map cannot hold"
+    else:
+        text += (
+            "; the path gave that baseline, so the track was lost for another reason (texture, blur, "
+            "ORB-SLAM3's randomness: estimate.orbslam3.runs repeats the run)"
+        )
+    return (
+        text + ": a map video of the scene (trial.yaml cameras[].map_video, docs/trial-folder.md) lets "
+        "it track the trial in a map made beforehand"
+    )
+
 
 #: A calibration scale more than this factor from the scene depth of the move is warned about. On
 #: 88 camera runs scaled by their move (paper-sim, paper-lab x 3, multi-segment) the ratio had
@@ -1046,6 +1116,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     from softpipe import kinematics
     from softpipe.projection import project
     from softpipe.slam import align
+    from softpipe.slam.parallax import view_window_deg
     from softpipe.sources.intrinsics import fit_to_video, read_intrinsics
     from softpipe.sources.trial import load_trial, to_robot
     from softpipe.sources.video import index_video
@@ -1084,6 +1155,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
     slam_rows: dict[str, pd.DataFrame] = {}
     used_tracks: dict[str, Any] = {}  # the SLAM track each camera's current poses come from
     bridge_focal: dict[str, float] = {}  # focal length [px] of the frames the odometry measured
+    view_window: dict[str, float] = {}  # softpipe.slam.parallax.view_window_deg of each camera
 
     def process_camera(
         ci: int, overrides: dict[str, Any], alongside: contextlib.ExitStack, track_given: Any = None
@@ -1107,6 +1179,7 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
         intr, note = fit_to_video(read_intrinsics(files.intrinsics), vindex.width, vindex.height)
         if note:
             cam_w.append(f"camera {cam.name}: {note}")
+        view_window[cam.name] = view_window_deg(intr.width, intr.height, intr.K[0, 0], intr.K[1, 1])
         t0 = cam.calibration.last_frame + 1 if cam.calibration is not None else 0
         gap = fdf["dropped_before"].to_numpy()[t0] if 0 < t0 < len(fdf) else 0
         if gap:
@@ -1426,7 +1499,6 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
             "backend_info": json_safe(dict(track.info)),
             "intrinsics": str(files.intrinsics.name),
         }
-        tracked = cam_info[cam.name]["tracked_fraction"]
         map_info = dict(track.info).get("map_video", {})
         mapped = bool(map_info.get("used"))
         if mapped and (map_info["map_segments"] > 1 or map_info["last_state"] != "ok"):
@@ -1435,13 +1507,6 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 f"{Path(map_info['video']).name} in {map_info['map_segments']} map(s) (its last frame: "
                 f"{map_info['last_state']}): the trial may not be tracked in the map it built (turn the "
                 "camera more slowly, or move it further sideways, while recording it)"
-            )
-        if params.backend == "orbslam3" and tracked < _MAP_VIDEO_HINT_BELOW and not mapped:
-            cam_w.append(
-                f"camera {cam.name}: ORB-SLAM3 tracked {tracked:.0%} of the trajectory frames; a tip "
-                "camera that turns far but moves little sees what its map cannot hold: a map video "
-                "of the scene (trial.yaml cameras[].map_video, docs/trial-folder.md) lets it track the "
-                "trial in a map made beforehand"
             )
         slam_rows[cam.name] = pd.DataFrame(
             {
@@ -1693,6 +1758,13 @@ def run_estimate(interim_dir: Path, params: EstimateParams, out_dir: Path) -> Es
                 f"({params.max_bend_deg:g}): the SLAM translation there fits a loop of the segment better "
                 "than the bend its rotation shows (a drifting map)"
             )
+        budget = _parallax(
+            cam_info[cam.name], s0_poses[cam.name], res.T_S0_C_projected[:, ci], view_window[cam.name]
+        )
+        cam_info[cam.name]["parallax"] = json_safe(budget)
+        hint = _map_video_hint(cam.name, cam_info[cam.name], budget) if params.backend == "orbslam3" else None
+        if hint:
+            cam_warnings[cam.name].append(hint)
         glitches = rejected.get(cam.name, [])
         cam_info[cam.name]["translation_rejected_frames"] = glitches
         if glitches:
@@ -1821,6 +1893,13 @@ class _CameraDoc(BaseModel):
         0,
         description="frames not used as SLAM poses because a jump before them did not return (bridged "
         "where estimate.bridge_lost); 0 where jump_check kept the track after the jump",
+    )
+    parallax: dict[str, Any] | None = Field(
+        None,
+        description="the baseline the camera's path gave monocular SLAM (softpipe.slam.parallax): fraction "
+        "(share of trajectory frames with an earlier view within window_deg seen from at least "
+        "min_baseline_to_depth x scene_depth_m away; null with a reason where there is no scene depth), "
+        "median_ratio, view_sweep_deg, frames, scene_depth_source, poses",
     )
 
 
