@@ -27,6 +27,7 @@ def _metrics(e_t_slam: float, e_t_proj: float, tags: dict[str, object]) -> dict[
         "frames_total": 120,
         "tracked_fraction": 0.99,
         "covered_fraction": 1.0,
+        "parallax_median_ratio": 0.0314,
         "scale": 1.02,
         "scale_source": "calibration",
     }
@@ -159,7 +160,9 @@ def test_report_writes_every_file(trials_dir: Path, tmp_path: Path) -> None:
         119,
     )
     md = (out / "summary.md").read_text()
-    assert "| covered (SLAM + bridged) |" in md and "| 99.0 % | 100.0 % | 118 / 119 of 120 |" in md
+    assert "| covered (SLAM + bridged) | baseline / depth (SLAM maps from 2 %) |" in md
+    assert "| 99.0 % | 100.0 % | 3.1 % | 118 / 119 of 120 |" in md
+    assert ok["parallax_median_ratio"] == 0.0314
     errors = pd.read_csv(out / "plots" / "errors.csv")
     a = errors[errors["trial"] == "a"]
     assert len(a) == 30

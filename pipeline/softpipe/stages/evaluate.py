@@ -195,6 +195,15 @@ class CameraMetricsDoc(BaseModel):
     covered_fraction: float | None = Field(
         description="from estimate.json: trajectory frames SLAM posed or rotation odometry bridged"
     )
+    parallax_median_ratio: float | None = Field(
+        None,
+        description="from estimate.json cameras[].parallax: median over the trajectory frames of the "
+        "farthest earlier view within the window, over the scene depth (ORB-SLAM3 maps new points "
+        "from about 0.02 on); null where unknown",
+    )
+    parallax_fraction: float | None = Field(
+        None, description="from estimate.json cameras[].parallax: share of trajectory frames that reach it"
+    )
     scale: float | None = Field(description="from estimate.json: metres per SLAM unit")
     scale_source: str
     sync_offset_s: float | None = Field(description="t_mocap = t_camera + offset_s (ingest.json)")
@@ -397,6 +406,8 @@ def _evaluate_camera(
         "backend": str(cam_info.get("backend", "")),
         "tracked_fraction": _num(cam_info.get("tracked_fraction")),
         "covered_fraction": _num(cam_info.get("covered_fraction", cam_info.get("posed_fraction"))),
+        "parallax_median_ratio": _num((cam_info.get("parallax") or {}).get("median_ratio")),
+        "parallax_fraction": _num((cam_info.get("parallax") or {}).get("fraction")),
         "scale": _num(cam_info.get("scale")),
         "scale_source": str(cam_info.get("scale_source", "")),
         "sync_offset_s": _num(sync.get("offset_s")),

@@ -137,6 +137,7 @@ def summary_rows(results: Iterable[TrialResult]) -> list[dict[str, Any]]:
                 row[f"{short}_oracle_sim3"] = _num((cm.get("oracle_sim3") or {}).get(key))
             row["tracked_fraction"] = _num(cm.get("tracked_fraction"))
             row["covered_fraction"] = _num(cm.get("covered_fraction"))
+            row["parallax_median_ratio"] = _num(cm.get("parallax_median_ratio"))
             row["frames_evaluated"] = cm.get("frames_evaluated")
             row["frames_evaluated_projected"] = cm.get("frames_evaluated_projected")
             row["frames_total"] = cm.get("frames_total")
@@ -222,7 +223,13 @@ def summary_table(rows: Sequence[dict[str, Any]]) -> tuple[list[str], list[list[
     header = ["trial", "camera", "status"]
     for _, _, label in METRIC_KEYS:
         header += [f"{label} SLAM", f"{label} projected"]
-    header += ["tracked (SLAM)", "covered (SLAM + bridged)", "frames SLAM / projected", "scale from"]
+    header += [
+        "tracked (SLAM)",
+        "covered (SLAM + bridged)",
+        "baseline / depth (SLAM maps from 2 %)",
+        "frames SLAM / projected",
+        "scale from",
+    ]
     body = []
     for r in rows:
         if r["status"] != "ok" or not r.get("camera"):
@@ -236,11 +243,13 @@ def summary_table(rows: Sequence[dict[str, Any]]) -> tuple[list[str], list[list[
             line += [fmt_num(r[f"{short}_slam"]), fmt_num(r[f"{short}_projected"])]
         tf = r.get("tracked_fraction", math.nan)
         cf = r.get("covered_fraction", math.nan)
+        pr = r.get("parallax_median_ratio", math.nan)
         n_proj = r.get("frames_evaluated_projected")
         n_proj_text = "—" if n_proj is None else str(n_proj)
         line += [
             "—" if not np.isfinite(tf) else f"{100 * tf:.1f} %",
             "—" if not np.isfinite(cf) else f"{100 * cf:.1f} %",
+            "—" if not np.isfinite(pr) else f"{100 * pr:.1f} %",
             f"{r.get('frames_evaluated')} / {n_proj_text} of {r.get('frames_total')}",
             str(r.get("scale_source", "")),
         ]
