@@ -148,6 +148,7 @@ def test_report_writes_every_file(trials_dir: Path, tmp_path: Path) -> None:
     assert (out / "report.pdf").read_bytes().startswith(b"%PDF")
     html = (out / "index.html").read_text()
     assert "camera tip never initialised" in html
+    assert "<th>baseline / depth (SLAM maps from 2 %)</th>" in html and "<td>3.1 %</td>" in html
     assert "http://" not in html.replace("http://www.w3.org", "") and "https://" not in html
     # 3 ok trials x (trajectory, errors, shape, sync) figures
     assert html.count('<img src="data:image/png;base64,') == 12
