@@ -3,6 +3,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -65,3 +66,44 @@ def test_all_exported_schemas_are_current() -> None:
         assert path.is_file() and json.loads(path.read_text()) == doc, (
             f"{path} missing or stale: run 'softpipe schemas export'"
         )
+
+
+def test_estimate_prints_each_cameras_tracking_scale_and_baseline(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from typer.testing import CliRunner
+
+    import softpipe.stages.estimate as est
+
+    cams = {
+        "tip": {
+            "tracked_fraction": 0.36,
+            "bridged_fraction": 0.64,
+            "scale": 3.031,
+            "scale_source": "calibration",
+            "parallax": {"median_ratio": 0.0087},
+        },
+        "cam2": {
+            "tracked_fraction": 1.0,
+            "scale": 0.5,
+            "scale_source": "kinematics",
+            "parallax": {"fraction": None},
+        },
+    }
+    seen = {}
+
+    def fake(interim: Path, params: object, out: Path) -> object:
+        seen["interim"], seen["out"] = interim, out
+        return est.EstimateResult(out, cams, 119, 1.5, ["camera tip: lost"])
+
+    monkeypatch.setattr(est, "run_estimate", fake)
+    res = CliRunner().invoke(app, ["estimate", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 0, res.output
+    assert seen == {"interim": tmp_path, "out": tmp_path / "o"}
+    lines = res.stdout.splitlines()
+    assert (
+        "tip: tracked 36.0 %, bridged by rotation odometry 64.0 %, scale 3.031 (calibration), "
+        "baseline 0.9 % of the scene depth" in lines
+    )
+    assert "cam2: tracked 100.0 %, scale 0.5 (kinematics)" in lines
+    assert "warning: camera tip: lost" in res.stderr

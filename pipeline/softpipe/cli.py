@@ -116,10 +116,12 @@ def estimate(
     res = run_estimate(interim_dir, est_params, out)
     for name, info in res.cameras.items():
         bridged = info.get("bridged_fraction", 0.0)
+        ratio = (info.get("parallax") or {}).get("median_ratio")
         typer.echo(
             f"{name}: tracked {100 * info['tracked_fraction']:.1f} %"
             + (f", bridged by rotation odometry {100 * bridged:.1f} %" if bridged else "")
             + f", scale {info['scale']:.4g} ({info['scale_source']})"
+            + (f", baseline {100 * ratio:.1f} % of the scene depth" if ratio is not None else "")
         )
     for w in res.warnings:
         typer.echo(f"warning: {w}", err=True)
