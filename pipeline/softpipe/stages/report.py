@@ -15,6 +15,7 @@ import base64
 import io
 import json
 import math
+import textwrap
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -567,15 +568,21 @@ def _pdf_table_pages(pdf: Any, title: str, subtitle: str, head: list[str], body:
         )
         ax = fig.add_axes((0.01, 0.02, 0.98, 0.88))
         ax.axis("off")
+        # header labels wrapped onto lines of at most 14 characters, their row as tall as the most lines
+        labels = [textwrap.fill(h, 14) for h in head]
         table = ax.table(
             cellText=[[c[:60] for c in row] for row in chunk],
-            colLabels=head,
+            colLabels=labels,
             loc="upper center",
             cellLoc="center",
         )
         table.auto_set_font_size(False)
         table.set_fontsize(6)
         table.scale(1, 1.25)
+        lines = max(label.count("\n") + 1 for label in labels)
+        for j in range(len(labels)):
+            cell = table[0, j]
+            cell.set_height(cell.get_height() * (0.3 + 0.7 * lines))
         pdf.savefig(fig)
         plt.close(fig)
 
