@@ -44,23 +44,21 @@ TRIAL = re.compile(r"_traj(\d+)_L(\d+)_")
 
 
 @cache
-def _renderer(scene: str, scene_seed: int, intrinsics: Path) -> Any:
-    """A renderer of the trial's scene through its camera (distortion left out: depths only)."""
+def _renderer(scene: str, scene_seed: int, camera: tuple[int, int, float, float, float, float]) -> Any:
+    """A renderer of a simulated scene through a pinhole camera (width, height, fx, fy, cx, cy;
+    distortion left out: depths only), built once per scene and camera."""
     from softpipe.sim.camera import PinholeCamera
     from softpipe.sim.render import Renderer, RenderOptions
     from softpipe.sim.scenes import cage_scene, room_scene
-    from softpipe.sources.intrinsics import read_intrinsics
 
-    intr = read_intrinsics(intrinsics)
-    K = intr.K
-    cam = PinholeCamera(intr.width, intr.height, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     world = room_scene(scene_seed) if scene == "room" else cage_scene(scene_seed)
-    return cam, Renderer(cam, world, RenderOptions.clean(), seed=0)
+    return Renderer(PinholeCamera(*camera), world, RenderOptions.clean(), seed=0)
 
 
 def truth_budget(trial_dir: Path) -> dict[str, dict[str, Any]]:
     """Per camera: the budget of the simulator's poses at the depth the renderer's rays meet."""
     from softpipe.sim.presets import T_W_E
+    from softpipe.sources.intrinsics import read_intrinsics
     from softpipe.sources.trial import load_trial
 
     truth = json.loads((trial_dir / "truth" / "truth.json").read_text())
@@ -71,8 +69,11 @@ def truth_budget(trial_dir: Path) -> dict[str, dict[str, Any]]:
     t0 = int(truth["t0_frame"])
     out = {}
     for c in trial.cameras:
-        cam, renderer = _renderer(truth["scene"], int(truth["scene_seed"]), c.intrinsics)
-        window = view_window_deg(cam.width, cam.height, cam.fx, cam.fy)
+        intr = read_intrinsics(c.intrinsics)
+        K = intr.K
+        camera = (intr.width, intr.height, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        renderer = _renderer(truth["scene"], int(truth["scene_seed"]), camera)
+        window = view_window_deg(intr.width, intr.height, K[0, 0], K[1, 1])
         T = transform_from_pose7(poses[poses["camera"] == c.name].sort_values("frame")[POSE].to_numpy())
         depths = renderer.view_depths(T_E_S0 @ T[t0])
         depth = float(np.nanmedian(depths)) if np.isfinite(depths).any() else float("nan")
@@ -80,20 +81,11 @@ def truth_budget(trial_dir: Path) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _transforms(df: pd.DataFrame, cols: list[str]) -> np.ndarray:
-    """(N, 4, 4) poses of a table's pose columns; NaN where a row has none."""
-    values = df[cols].to_numpy(dtype=np.float64)
-    T = np.full((len(df), 4, 4), np.nan)
-    ok = np.isfinite(values).all(axis=1)
-    if ok.any():
-        T[ok] = transform_from_pose7(values[ok])
-    return T
-
-
 def estimate_budget(processed: Path, interim: Path, raw: Path) -> dict[str, dict[str, Any]]:
     """Per camera: estimate.json's budget, or the same recomputed from the stage's outputs."""
     from softpipe.sources.intrinsics import fit_to_video, read_intrinsics
     from softpipe.stages.estimate import _parallax
+    from softpipe.stages.evaluate import _poses
 
     doc = json.loads((processed / "estimate.json").read_text())
     out = {}
@@ -107,11 +99,9 @@ def estimate_budget(processed: Path, interim: Path, raw: Path) -> dict[str, dict
             shape = pd.read_parquet(processed / "shape.parquet")
         assert shape is not None
         s = slam[slam["camera"] == name].sort_values("frame")
-        T_s0 = _transforms(s, [f"s0_{c}" for c in POSE])
-        p = shape[shape["camera"] == name].sort_values("frame")
-        projected = _transforms(p, POSE)
-        ingest = json.loads((interim / "ingest.json").read_text())
-        size = ingest["cameras"][name]
+        T_s0 = _poses(s, "s0_")
+        projected = _poses(shape[shape["camera"] == name].sort_values("frame"))
+        size = json.loads((interim / "ingest.json").read_text())["cameras"][name]
         intr, _ = fit_to_video(
             read_intrinsics(raw / info["intrinsics"]),
             int(size["width"]),
