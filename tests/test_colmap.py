@@ -78,6 +78,7 @@ def test_model_holding_the_trajectory_start_is_kept() -> None:
         ({"bogus": 1}, ConfigError, r"unknown parameter\(s\) \['bogus'\]"),
         ({"overlap": 0}, ArgumentError, r"overlap: found 0; expected an integer >= 1"),
         ({"stride": 0}, ArgumentError, r"stride: found 0; expected an integer >= 1"),
+        ({"min_tri_angle": 0}, ArgumentError, r"min_tri_angle: found 0; expected degrees in \(0, 90\)"),
         (
             {"vocab_tree": "/nonexistent/tree.bin"},
             ArgumentError,

@@ -53,6 +53,10 @@ DEFAULTS: dict[str, Any] = {
     # Smallest triangulation angle (deg) of the initial pair. COLMAP's 16 deg refuses a tip camera's
     # short calibration move (a few cm at half a metre: 5-10 deg); 4 deg still gives stable depth.
     "init_min_tri_angle": 4.0,
+    # Smallest triangulation angle (deg) of every later point, when it is made and when the mapper
+    # filters (COLMAP's triangulation.min_angle and mapper.filter_min_tri_angle, 1.5 by default):
+    # a short robot's tip camera gives its views about 0.6 deg (softpipe.slam.parallax).
+    "min_tri_angle": 1.5,
     # Reconstruct every stride-th frame from the trajectory start on (1: every frame); the frames
     # between two registered ones get the SE(3) interpolation of their poses (base.fill_skipped).
     "stride": 1,
@@ -83,6 +87,10 @@ class ColmapBackend:
         for key, lo in (("max_features", 16), ("overlap", 1), ("min_model_size", 2), ("stride", 1)):
             if int(p[key]) < lo:
                 raise ArgumentError(f"estimate.colmap.{key}: found {p[key]}; expected an integer >= {lo}")
+        if not 0.0 < float(p["min_tri_angle"]) < 90.0:
+            raise ArgumentError(
+                f"estimate.colmap.min_tri_angle: found {p['min_tri_angle']}; expected degrees in (0, 90)"
+            )
         if p["vocab_tree"] is not None and not Path(p["vocab_tree"]).is_file():
             raise ArgumentError(
                 f"estimate.colmap.vocab_tree: {p['vocab_tree']} does not exist; expected a local COLMAP "
@@ -182,6 +190,8 @@ class ColmapBackend:
             opts.random_seed = int(p["seed"])
             opts.min_model_size = int(p["min_model_size"])
             opts.mapper.init_min_tri_angle = float(p["init_min_tri_angle"])
+            opts.triangulation.min_angle = float(p["min_tri_angle"])
+            opts.mapper.filter_min_tri_angle = float(p["min_tri_angle"])
             # The intrinsics are calibrated: keep them fixed rather than let SfM re-estimate them.
             opts.ba_refine_focal_length = False
             opts.ba_refine_principal_point = False
