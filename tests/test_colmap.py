@@ -138,3 +138,22 @@ def test_fisheye_camera_is_accepted_and_featureless_frames_are_lost() -> None:
     tr = ColmapBackend().run(frames, fish, {"global_ba": False})
     assert tr.state.tolist() == ["lost"] * 3 and tr.info["kept_model"] == -1
     assert tr.info["camera_model"] == "OPENCV_FISHEYE"
+
+
+@pytest.mark.parametrize(("given", "angle"), [({}, 1.5), ({"min_tri_angle": 0.5}, 0.5)])
+def test_the_triangulation_angles_reach_the_mapper(
+    monkeypatch: pytest.MonkeyPatch, given: dict[str, float], angle: float
+) -> None:
+    seen = {}
+
+    def mapping(db: object, images: object, out: object, options: object) -> dict[int, object]:
+        seen["min_angle"] = options.triangulation.min_angle  # type: ignore[attr-defined]
+        seen["filter"] = options.mapper.filter_min_tri_angle  # type: ignore[attr-defined]
+        seen["init"] = options.mapper.init_min_tri_angle  # type: ignore[attr-defined]
+        return {}
+
+    monkeypatch.setattr(pycolmap, "incremental_mapping", mapping)
+    frames = [(i, np.full((48, 64), 128, np.uint8)) for i in range(3)]
+    tr = ColmapBackend().run(frames, intrinsics(64, 48), {"global_ba": False, **given})
+    assert tr.state.tolist() == ["lost"] * 3
+    assert seen == {"min_angle": angle, "filter": angle, "init": DEFAULTS["init_min_tri_angle"]}
