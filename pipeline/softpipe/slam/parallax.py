@@ -70,10 +70,9 @@ def parallax_budget(
         "min_baseline_to_depth": float(min_ratio),
     }
     rows = np.flatnonzero(np.isfinite(T).all(axis=(1, 2)))
-    late = rows[rows >= start]
     if not (math.isfinite(scene_depth_m) and scene_depth_m > 0):
         return {**out, "fraction": None, "frames": 0, "reason": "no scene depth"}
-    if late.size == 0:
+    if not (rows >= start).any():
         return {**out, "fraction": None, "frames": 0, "reason": "no pose from the trajectory start on"}
     if rows.size > max_frames:
         rows = rows[np.unique(np.linspace(0, rows.size - 1, max_frames).round().astype(np.int64))]
@@ -81,13 +80,14 @@ def parallax_budget(
     axis = T[rows, :3, 2]  # optical axis (z of the OpenCV camera frame) in S0
     axis = axis / np.linalg.norm(axis, axis=1, keepdims=True)
     cos_window = math.cos(math.radians(window_deg))
+    measured = np.flatnonzero(rows >= start)  # positions in rows of the frames from start on
     ratios = []
-    for j in np.flatnonzero(rows >= start):
+    for j in measured:
         near = axis[:j] @ axis[j] >= cos_window
         best = np.linalg.norm(pos[:j][near] - pos[j], axis=1).max(initial=0.0)
         ratios.append(best / scene_depth_m)
     r = np.asarray(ratios)
-    first = int(np.flatnonzero(rows >= start)[0])
+    first = int(measured[0])
     sweep = np.degrees(np.arccos(np.clip(axis[first:] @ axis[first], -1.0, 1.0))).max()
     return {
         **out,
